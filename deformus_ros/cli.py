@@ -1,0 +1,118 @@
+"""The `deformus` command: check-scene, frame, simulate, demo, bench, node, replay.
+
+Exit status 0 on success, 2 on invalid input (scene, pose, trajectory), with the error on stderr.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .paths import default_scene_path
+from .pose import PoseError
+from .scene import SceneError
+
+INPUT_ERRORS = (SceneError, PoseError)
+
+
+def _scene_arguments(parser: argparse.ArgumentParser, positional: bool = False) -> None:
+    if positional:
+        parser.add_argument("scene", type=Path, help="scene YAML file")
+    else:
+        parser.add_argument("--scene", type=Path, default=None, help="scene YAML file (default: the vessel phantom)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE",
+                        help="override a scene value, e.g. --set acquisition.plane_waves=7 (repeatable)")
+
+
+def _load(args):
+    from .scene import load_scene
+    return load_scene(args.scene or default_scene_path(), args.overrides)
+
+
+def cmd_check_scene(args) -> int:
+    from .scatterers import expected_count
+    scene = _load(args)
+    box, probe, acq = scene.box, scene.probe, scene.acquisition
+    print(f"scene {scene.name!r} ({scene.source}), content hash {scene.content_hash}, seed {scene.seed}")
+    print(f"phantom {box.size_x_m * 1e3:g} x {box.size_y_m * 1e3:g} x {box.depth_m * 1e3:g} mm of "
+          f"{scene.background}")
+    print("tissues:")
+    for m in scene.materials:
+        mech = "void (not meshed)" if m.void else f"E {m.youngs_modulus_pa / 1e3:g} kPa, nu {m.poisson_ratio:g}"
+        print(f"  {m.name:<16} {mech}, echogenicity {m.echogenicity:g}")
+    print("inclusions:")
+    for inc in scene.inclusions:
+        print(f"  {inc.name:<16} {inc.kind}, {inc.tissue}"
+              + (f" around {inc.inner_tissue}" if inc.inner_tissue else "")
+              + f", approx. volume {inclusion_volume_m3(scene, inc) * 1e9:.0f} mm^3")
+    print(f"probe {probe.name}: {probe.n_elements} elements, pitch {probe.pitch_m * 1e3:g} mm, "
+          f"fc {probe.center_frequency_hz / 1e6:g} MHz, bandwidth {probe.fractional_bandwidth * 100:g} %, "
+          f"face {probe.face_length_m * 1e3:g} x {probe.face_width_m * 1e3:g} mm, "
+          f"fillet {probe.fillet_radius_m * 1e3:g} mm")
+    print(f"acquisition: {acq.n_plane_waves} plane waves over {acq.steering_min_rad * 57.29578:g}.."
+          f"{acq.steering_max_rad * 57.29578:g} deg, {acq.dynamic_range_db:g} dB, crop x "
+          f"{acq.crop_x_m[0] * 1e3:g}..{acq.crop_x_m[1] * 1e3:g} mm, z {acq.crop_z_m[0] * 1e3:g}.."
+          f"{acq.crop_z_m[1] * 1e3:g} mm, {len(acq.z_m)} x {len(acq.x_m)} pixels, preset {acq.preset}")
+    fov_volume = ((acq.crop_x_m[1] - acq.crop_x_m[0]) * (acq.crop_z_m[1] - acq.crop_z_m[0])
+                  * acq.elevation_slab_m)
+    print(f"friction: tau0 {scene.friction.tau0_pa / 1e3:g} kPa, alpha {scene.friction.alpha:g}; "
+          f"effects: {', '.join(f'{k}={v}' for k, v in scene.effects.items())}")
+    print(f"expected scatterers in the field of view: {expected_count(scene, fov_volume):.0f} "
+          f"({scene.scatterers.density_per_m3 * 1e-9:g} per mm^3, {acq.elevation_slab_m * 1e3:g} mm slab)")
+    return 0
+
+
+def inclusion_volume_m3(scene, inclusion) -> float:
+    """Monte-Carlo-free volume estimate on a regular grid (good to a few % for mm-size inclusions)."""
+    import numpy as np
+    from .scene import tissue_labels
+    step = 0.25e-3
+    lo, hi = scene.box.lower_m, scene.box.upper_m
+    if inclusion.kind != "layer":
+        reach = max(inclusion.outer_radius_m, *inclusion.semi_axes_m)
+        c = np.asarray(inclusion.center_m)
+        lo, hi = np.maximum(lo, c - reach), np.minimum(hi, c + reach)
+        if inclusion.kind != "sphere" and inclusion.kind != "ellipsoid":
+            axis = int(np.argmax(np.abs(inclusion.axis)))
+            lo[axis], hi[axis] = c[axis] - step * 2, c[axis] + step * 2  # per unit length, scaled below
+    grid = [np.arange(a + step / 2, b, step) for a, b in zip(lo, hi)]
+    points = np.stack(np.meshgrid(*grid, indexing="ij"), axis=-1).reshape(-1, 3)
+    labels = tissue_labels(scene, points)
+    inside = np.isin(labels, [scene.label_of(inclusion.tissue)]
+                     + ([scene.label_of(inclusion.inner_tissue)] if inclusion.inner_tissue else []))
+    volume = inside.sum() * step**3
+    if inclusion.kind in ("cylinder", "hollow_cylinder"):
+        axis = int(np.argmax(np.abs(inclusion.axis)))
+        length = min(inclusion.length_m, (scene.box.upper_m - scene.box.lower_m)[axis])
+        volume *= length / (len(grid[axis]) * step)
+    return float(volume)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="deformus", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("check-scene", help="validate a scene and print a summary")
+    _scene_arguments(p, positional=True)
+    p.set_defaults(run=cmd_check_scene)
+
+    for name, target in (("node", "main"), ("replay", "replay_main")):
+        p = sub.add_parser(name, help=f"the ROS 2 {'simulator node' if name == 'node' else 'pose replay'}",
+                           add_help=False)
+        p.set_defaults(ros_entry=target)
+
+    args, rest = parser.parse_known_args(argv)
+    if getattr(args, "ros_entry", None):
+        from . import node
+        return getattr(node, args.ros_entry)(rest) or 0
+    if rest:
+        parser.error(f"unrecognised arguments: {' '.join(rest)}")
+    try:
+        return args.run(args)
+    except INPUT_ERRORS as e:
+        print(f"deformus {args.command}: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

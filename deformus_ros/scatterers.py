@@ -1,0 +1,189 @@
+"""Stage A: the tissue's scatterer map, SCUS-style — hashed cubic cells, nothing stored.
+
+Space is cut into cubic cells of side h. The scatterers of cell (i, j, k) are a pure function of the cell index
+and the scene seed: a stateless counter-based hash (splitmix64) gives the cell a Poisson count with mean
+density * h^3, uniform positions inside the cell and N(0, 1) amplitudes. Because every cell is an independent
+Poisson process of the same intensity, the union is a homogeneous Poisson process with no seams at cell
+faces; because nothing depends on which query asked, two overlapping queries (or two processes) return
+bit-identical scatterers on their overlap. Memory is the size of the answer, never of the phantom.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from .pose import Pose
+from .scene import Scene, tissue_labels
+
+# Poisson counts are drawn by inversion in chunks of this mean or less, so exp(-mean) never underflows.
+_POISSON_CHUNK_MEAN = 64.0
+_CELL_OFFSET = 1 << 31  # cell indices are shifted to non-negative before hashing
+
+
+@dataclass(frozen=True)
+class ScattererSet:
+    positions_m: np.ndarray  # (N, 3) reference (undeformed) positions, phantom frame
+    amplitudes: np.ndarray  # (N,) N(0, 1) draw times the echogenicity of the tissue at the reference position
+    labels: np.ndarray  # (N,) tissue label (index into scene.materials)
+
+    def __len__(self) -> int:
+        return len(self.amplitudes)
+
+    def subset(self, mask: np.ndarray) -> "ScattererSet":
+        return ScattererSet(self.positions_m[mask], self.amplitudes[mask], self.labels[mask])
+
+
+def field_of_view_box(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """The imaged region in the probe frame: the crop laterally and in depth, the elevation slab."""
+    acq = scene.acquisition
+    half_slab = acq.elevation_slab_m / 2
+    lower = np.array([acq.crop_x_m[0], -half_slab, acq.crop_z_m[0]])
+    upper = np.array([acq.crop_x_m[1], half_slab, acq.crop_z_m[1]])
+    return lower, upper
+
+
+def fetch_box(scene: Scene, pose: Pose, lower_probe_m, upper_probe_m, seed: int | None = None) -> ScattererSet:
+    """All of the map's scatterers inside an oriented box, given by its corners in the frame of `pose`.
+
+    `seed` replaces the scene seed (a re-seeded control map); the default is the scene's own map.
+    """
+    lower = np.asarray(lower_probe_m, dtype=float)
+    upper = np.asarray(upper_probe_m, dtype=float)
+    corners = np.array([[(lower, upper)[b >> a & 1][a] for a in range(3)] for b in range(8)])
+    corners_phantom = pose.to_phantom(corners)
+    # Cells beyond the phantom hold no tissue: clip the search to the box.
+    aabb_lower = np.maximum(corners_phantom.min(axis=0), scene.box.lower_m)
+    aabb_upper = np.minimum(corners_phantom.max(axis=0), scene.box.upper_m)
+    if np.any(aabb_lower > aabb_upper):
+        return _empty()
+    h = scene.scatterers.cell_size_m
+    cell_lower = np.floor(aabb_lower / h).astype(np.int64)
+    cell_upper = np.floor(aabb_upper / h).astype(np.int64)
+    positions, normal_draws = _scatterers_in_oriented_box(
+        cell_lower, cell_upper, h, np.uint64(scene.seed if seed is None else seed),
+        scene.scatterers.density_per_m3 * h**3, pose.position_m, np.ascontiguousarray(pose.rotation),
+        lower, upper, scene.box.lower_m, scene.box.upper_m)
+    labels = tissue_labels(scene, positions)
+    amplitudes = normal_draws * scene.echogenicity_by_label[labels]
+    return ScattererSet(positions, amplitudes, labels)
+
+
+def fetch_field_of_view(scene: Scene, pose: Pose, margin_m: float = 0.0, seed: int | None = None) -> ScattererSet:
+    lower, upper = field_of_view_box(scene)
+    return fetch_box(scene, pose, lower - margin_m, upper + margin_m, seed)
+
+
+def expected_count(scene: Scene, volume_m3: float) -> float:
+    return scene.scatterers.density_per_m3 * volume_m3
+
+
+def _empty() -> ScattererSet:
+    return ScattererSet(np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int32))
+
+
+# ------------------------------------------------------------------------------------------ numba kernels
+@numba.njit(cache=True, inline="always")
+def _splitmix(z):
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@numba.njit(cache=True, inline="always")
+def _uniform(key, counter):
+    """The counter-th uniform in [0, 1) of the stream `key` (53 random bits)."""
+    bits = _splitmix(key + (np.uint64(counter) + np.uint64(1)) * np.uint64(0x9E3779B97F4A7C15))
+    return np.float64(bits >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+
+
+@numba.njit(cache=True, inline="always")
+def _cell_key(seed, i, j, k):
+    h = _splitmix(seed ^ np.uint64(0xD1B54A32D192ED03))
+    h = _splitmix(h ^ np.uint64(i + _CELL_OFFSET))
+    h = _splitmix(h ^ np.uint64(j + _CELL_OFFSET))
+    return _splitmix(h ^ np.uint64(k + _CELL_OFFSET))
+
+
+@numba.njit(cache=True)
+def _poisson_count(key, mean):
+    count_stream = _splitmix(key ^ np.uint64(0x632BE59BD9B4E019))
+    total = 0
+    remaining = mean
+    chunk = 0
+    while remaining > 0.0:
+        lam = min(remaining, _POISSON_CHUNK_MEAN)
+        remaining -= lam
+        u = _uniform(count_stream, chunk)
+        chunk += 1
+        term = np.exp(-lam)
+        cdf = term
+        n = 0
+        while u > cdf and n < 1000:
+            n += 1
+            term *= lam / n
+            cdf += term
+        total += n
+    return total
+
+
+@numba.njit(cache=True, inline="always")
+def _scatterer(key, serial, h, i, j, k):
+    base = 5 * serial
+    x = (i + _uniform(key, base)) * h
+    y = (j + _uniform(key, base + 1)) * h
+    z = (k + _uniform(key, base + 2)) * h
+    # Box-Muller; 1 - u keeps the logarithm's argument in (0, 1].
+    radius = np.sqrt(-2.0 * np.log(1.0 - _uniform(key, base + 3)))
+    amplitude = radius * np.cos(2.0 * np.pi * _uniform(key, base + 4))
+    return x, y, z, amplitude
+
+
+@numba.njit(cache=True, inline="always")
+def _inside(x, y, z, position, rotation, lower, upper, slack):
+    # Probe-frame coordinates are the phantom offset projected on the probe axes (rotation's columns).
+    dx, dy, dz = x - position[0], y - position[1], z - position[2]
+    for a in range(3):
+        c = dx * rotation[0, a] + dy * rotation[1, a] + dz * rotation[2, a]
+        if c < lower[a] - slack or c > upper[a] + slack:
+            return False
+    return True
+
+
+@numba.njit(cache=True, parallel=True)
+def _scatterers_in_oriented_box(cell_lower, cell_upper, h, seed, mean_per_cell, position, rotation,
+                                lower, upper, box_lower, box_upper):
+    nx = cell_upper[0] - cell_lower[0] + 1
+    ny = cell_upper[1] - cell_lower[1] + 1
+    nz = cell_upper[2] - cell_lower[2] + 1
+    n_cells = nx * ny * nz
+    cell_slack = h * np.sqrt(3.0) / 2
+    counts = np.zeros(n_cells, dtype=np.int64)
+    for c in numba.prange(n_cells):
+        i = cell_lower[0] + c // (ny * nz)
+        j = cell_lower[1] + (c // nz) % ny
+        k = cell_lower[2] + c % nz
+        if _inside((i + 0.5) * h, (j + 0.5) * h, (k + 0.5) * h, position, rotation, lower, upper, cell_slack):
+            counts[c] = _poisson_count(_cell_key(seed, i, j, k), mean_per_cell)
+    offsets = np.zeros(n_cells + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum(counts)
+    points = np.empty((offsets[-1], 3))
+    amplitudes = np.empty(offsets[-1])
+    keep = np.zeros(offsets[-1], dtype=np.bool_)
+    for c in numba.prange(n_cells):
+        if counts[c] == 0:
+            continue
+        i = cell_lower[0] + c // (ny * nz)
+        j = cell_lower[1] + (c // nz) % ny
+        k = cell_lower[2] + c % nz
+        key = _cell_key(seed, i, j, k)
+        for s in range(counts[c]):
+            x, y, z, a = _scatterer(key, s, h, i, j, k)
+            slot = offsets[c] + s
+            points[slot, 0], points[slot, 1], points[slot, 2] = x, y, z
+            amplitudes[slot] = a
+            keep[slot] = (_inside(x, y, z, position, rotation, lower, upper, 0.0)
+                          and box_lower[0] <= x <= box_upper[0] and box_lower[1] <= y <= box_upper[1]
+                          and box_lower[2] <= z <= box_upper[2])
+    return points[keep], amplitudes[keep]
