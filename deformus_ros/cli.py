@@ -12,7 +12,16 @@ from .paths import default_scene_path
 from .pose import PoseError
 from .scene import SceneError
 
-INPUT_ERRORS = (SceneError, PoseError)
+
+def _input_errors() -> tuple:
+    from .trajectory import TrajectoryError
+    errors = [SceneError, PoseError, TrajectoryError]
+    try:
+        from .recording import RecordingError
+        errors.append(RecordingError)
+    except ImportError:  # ROS wheels absent: MCAP input is then unavailable anyway
+        pass
+    return tuple(errors)
 
 
 def _scene_arguments(parser: argparse.ArgumentParser, positional: bool = False) -> None:
@@ -88,6 +97,87 @@ def inclusion_volume_m3(scene, inclusion) -> float:
     return float(volume)
 
 
+def cmd_frame(args) -> int:
+    from .outputs import save_frame_npz, save_png
+    from .pipeline import Simulator
+    from .pose import parse_pose_mm
+    scene = _load_with_cli_options(args)
+    pose = parse_pose_mm(args.pose)
+    simulator = Simulator(scene, args.preset)
+    warm = simulator.prepare(deformation=False)
+    frame = simulator.simulate(pose)
+    save_frame_npz(args.out, frame, scene)
+    if args.png:
+        save_png(args.png, frame)
+    print(f"wrote {args.out}: {frame.bmode.shape[0]} x {frame.bmode.shape[1]} pixels, "
+          f"{len(frame.amplitudes)} scatterers, indentation {frame.indentation_m * 1e3:.3f} mm")
+    _print_stage_table([frame], warm)
+    return 0
+
+
+def _load_with_cli_options(args):
+    overrides = list(args.overrides)
+    if getattr(args, "density", None) is not None:
+        overrides.append(f"scatterers.density_per_mm3={args.density}")
+    if getattr(args, "angles", None) is not None:
+        overrides.append(f"acquisition.plane_waves={args.angles}")
+    args.overrides = overrides
+    return _load(args)
+
+
+def _print_stage_table(frames, warm: dict[str, float] | None = None) -> None:
+    import numpy as np
+    names = list(dict.fromkeys(n for f in frames for n in f.stage_seconds))
+    if warm:
+        print("once per run: " + ", ".join(f"{k} {v:.2f} s" for k, v in warm.items()))
+    print(f"{'stage':<28}{'frames':>7}{'median ms':>11}{'max ms':>9}")
+    for name in names:
+        values = [f.stage_seconds[name] for f in frames if name in f.stage_seconds]
+        print(f"{name:<28}{len(values):>7}{np.median(values) * 1e3:>11.1f}{max(values) * 1e3:>9.1f}")
+
+
+def cmd_simulate(args) -> int:
+    from .sequence import simulate_sequence
+    from .trajectory import read_trajectory
+    scene = _load_with_cli_options(args)
+    poses = read_trajectory(args.trajectory)
+    result = simulate_sequence(scene, poses, args.out, preset=args.preset, png_dir=args.png_dir,
+                               gif=args.gif, progress=sys.stderr.isatty())
+    _print_stage_table(result.frames, result.warm_up_seconds)
+    print(f"{len(result.frames)} frames written to {args.out}; {len(result.rejected)} poses rejected")
+    for reason in result.rejected:
+        print(f"  rejected: {reason}", file=sys.stderr)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .outputs import frame_title, save_contact_sheet
+    from .sequence import simulate_sequence
+    from .trajectory import paper_indentation_sequence, write_yaml
+    scene = _load_with_cli_options(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    poses = paper_indentation_sequence(scene, frames=args.frames)
+    write_yaml(out / "trajectory.yaml", poses)
+    print(f"demo: the paper's sec. 3.2 sequence, {len(poses)} frames, preset {args.preset or 'fast'}, "
+          f"scene {scene.name} -> {out}/")
+    result = simulate_sequence(scene, poses, out / "demo.mcap", preset=args.preset or "fast",
+                               png_dir=out / "frames", gif=out / "demo.gif", progress=sys.stderr.isatty())
+    save_contact_sheet(out / "contact_sheet.png", result.frames,
+                       [frame_title(i, f) for i, f in enumerate(result.frames)])
+    _print_stage_table(result.frames, result.warm_up_seconds)
+    for i, f in enumerate(result.frames):
+        print(f"frame {i}: indentation {f.indentation_m * 1e3:.2f} mm, contact area {f.contact_area_m2 * 1e6:.0f} "
+              f"mm^2, max |u| {f.max_displacement_m * 1e3:.2f} mm, stages {', '.join(f.stages)}")
+    print(f"wrote {out / 'demo.mcap'}, {out / 'contact_sheet.png'}, {out / 'demo.gif'}, {out / 'frames'}/")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import run_bench
+    return run_bench(quick=args.quick, out_dir=Path(args.out))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="deformus", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -95,6 +185,37 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("check-scene", help="validate a scene and print a summary")
     _scene_arguments(p, positional=True)
     p.set_defaults(run=cmd_check_scene)
+
+    p = sub.add_parser("frame", help="simulate one frame at a pose and write it as .npz")
+    _scene_arguments(p)
+    p.add_argument("--pose", required=True, help="'x y z qw qx qy qz': probe-face centre in mm, unit quaternion")
+    p.add_argument("--preset", choices=("reference", "fast", "preview"), default=None)
+    p.add_argument("--density", type=float, default=None, help="scatterers per mm^3")
+    p.add_argument("--angles", type=int, default=None, help="number of plane waves")
+    p.add_argument("--out", type=Path, required=True, help="output .npz")
+    p.add_argument("--png", type=Path, default=None, help="also write the B-mode as PNG")
+    p.set_defaults(run=cmd_frame)
+
+    p = sub.add_parser("simulate", help="simulate a trajectory (YAML, CSV or MCAP) and record it as MCAP")
+    _scene_arguments(p)
+    p.add_argument("--trajectory", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True, help="output .mcap")
+    p.add_argument("--preset", choices=("reference", "fast", "preview"), default=None)
+    p.add_argument("--png-dir", type=Path, default=None)
+    p.add_argument("--gif", type=Path, default=None)
+    p.set_defaults(run=cmd_simulate)
+
+    p = sub.add_parser("demo", help="the paper's sec. 3.2 tilted indentation sequence: MCAP, PNGs, GIF")
+    _scene_arguments(p)
+    p.add_argument("--out", type=Path, default=Path("out/demo"))
+    p.add_argument("--preset", choices=("reference", "fast", "preview"), default=None)
+    p.add_argument("--frames", type=int, default=5)
+    p.set_defaults(run=cmd_demo)
+
+    p = sub.add_parser("bench", help="what accuracy costs in time: tables and plots")
+    p.add_argument("--quick", action="store_true", help="small sizes (minutes), as run in the test suite")
+    p.add_argument("--out", type=Path, default=Path("bench/results"))
+    p.set_defaults(run=cmd_bench)
 
     for name, target in (("node", "main"), ("replay", "replay_main")):
         p = sub.add_parser(name, help=f"the ROS 2 {'simulator node' if name == 'node' else 'pose replay'}",
@@ -109,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unrecognised arguments: {' '.join(rest)}")
     try:
         return args.run(args)
-    except INPUT_ERRORS as e:
+    except _input_errors() as e:
         print(f"deformus {args.command}: {e}", file=sys.stderr)
         return 2
 

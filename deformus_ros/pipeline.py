@@ -1,0 +1,203 @@
+"""Stages B–D per pose: back-projection -> contact solve -> deformed scatterers -> B-mode.
+
+"Simulate only what the scene calls for": each effect in the scene's `effects` is `on`, `off` or `auto`, and
+`auto` is decided from the scene and the pose (see `resolve_effects`). A rigid scene builds no mesh; a probe
+out of contact solves nothing; a frictionless scene does no friction work; an unchanged pose reuses the last
+contact solution. Every frame lists the stages that ran and their times.
+"""
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from . import imaging
+from .deformation import deformed_field_of_view
+from .pose import Pose, PoseError
+from .scatterers import fetch_box, fetch_field_of_view
+from .scene import PRESETS, Scene, SceneError
+
+# A pose whose probe-face centre is further than this from the phantom cannot be a scan of it.
+MAX_DISTANCE_FROM_PHANTOM_M = 0.05
+
+
+@dataclass(frozen=True)
+class Effects:
+    deformation: bool
+    friction: bool
+    fov_expansion: bool
+    elevation: bool
+    attenuation: bool
+    compounding: bool
+
+
+def resolve_effects(scene: Scene, in_contact: bool) -> Effects:
+    """`auto` -> on where the scene and the pose make the effect matter, off where it would change nothing."""
+    choice = scene.effects
+
+    def decide(name: str, matters: bool) -> bool:
+        return matters if choice[name] == "auto" else choice[name] == "on"
+
+    deformation = decide("deformation", in_contact) and in_contact
+    return Effects(
+        deformation=deformation,
+        friction=deformation and decide("friction", not scene.friction.frictionless),
+        fov_expansion=deformation and decide("fov_expansion", True),
+        elevation=decide("elevation", True),
+        attenuation=decide("attenuation", scene.acquisition.attenuation_db_cm_mhz > 0),
+        compounding=decide("compounding", scene.acquisition.n_plane_waves > 1),
+    )
+
+
+@dataclass(frozen=True)
+class Frame:
+    bmode: np.ndarray  # (H, W) uint8
+    envelope: np.ndarray  # (H, W) float32
+    x_m: np.ndarray  # (W,) lateral pixel centres, probe frame
+    z_m: np.ndarray  # (H,) depth pixel centres, row 0 nearest the probe face
+    angles_rad: np.ndarray  # the plane waves that were compounded
+    fs_hz: float  # RF sampling frequency
+    stages: tuple[str, ...]
+    stage_seconds: dict[str, float]
+    indentation_m: float
+    contact_force_n: np.ndarray | None  # total force of the probe on the tissue, phantom frame
+    contact_area_m2: float
+    max_displacement_m: float
+    scatterers_probe_m: np.ndarray  # (N, 3) what was imaged, probe frame
+    amplitudes: np.ndarray  # (N,)
+    pose: Pose
+    reference_pose: Pose
+    effects: Effects
+    displacement_at: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
+
+
+class Simulator:
+    """One scene, many poses. Heavy state (JIT kernels, the FEM precompute) is built once, lazily."""
+
+    def __init__(self, scene: Scene, preset: str | None = None):
+        self.scene = scene
+        self.preset = preset or scene.acquisition.preset
+        if self.preset not in PRESETS:
+            raise SceneError(f"preset: got {self.preset!r}, expected one of {PRESETS}")
+        self._mechanics = None
+        self._last_contact = None  # (pose, back-projection, contact result) of the last deformed frame
+
+    # -------------------------------------------------------------------------------------- set-up
+    def prepare(self, deformation: bool = True) -> dict[str, float]:
+        """Compile kernels and, unless the scene is rigid, build the FEM precompute now, so that no frame
+        pays for them. Returns the seconds each took."""
+        seconds = {"jit_warm_up": imaging.warm_up(self.scene.probe, self.scene.acquisition, self.preset)}
+        start = time.perf_counter()
+        fetch_box(self.scene, Pose(np.zeros(3), np.diag([1.0, -1.0, -1.0])), np.full(3, -1e-3), np.full(3, 1e-3))
+        seconds["jit_scatterers"] = time.perf_counter() - start
+        if deformation and self.scene.effects["deformation"] != "off":
+            start = time.perf_counter()
+            self.mechanics()
+            seconds["fem_precompute"] = time.perf_counter() - start
+        return seconds
+
+    def mechanics(self):
+        if self._mechanics is None:
+            from .fem import precompute
+            self._mechanics = precompute(self.scene)
+        return self._mechanics
+
+    # -------------------------------------------------------------------------------------- per pose
+    def simulate(self, pose: Pose) -> Frame:
+        from .backprojection import back_project, probe_signed_distance
+        check_pose_near_phantom(self.scene, pose)
+        timer = _StageTimer()
+        scene, probe = self.scene, self.scene.probe
+
+        with timer("backprojection"):
+            projection = back_project(probe, scene.box, pose)
+        effects = resolve_effects(scene, projection.in_contact)
+
+        contact = None
+        displacement = None
+        max_displacement = 0.0
+        if effects.deformation:
+            if self._mechanics is None:
+                with timer("fem_precompute"):
+                    self.mechanics()
+            contact = self._contact(pose, projection, effects, timer)
+            mechanics = self._mechanics
+            from .contact import displacement_at, max_displacement_in_box
+            from .scatterers import field_of_view_box
+            lower, upper = field_of_view_box(scene)
+            # Tissue reaching the view can come from as far away as the probe moved it.
+            reach = projection.indentation_m + 2e-3
+            max_displacement = float(max_displacement_in_box(mechanics, contact, pose, lower - reach,
+                                                             upper + reach))
+
+            def displacement(points_m, _contact=contact):
+                return displacement_at(mechanics, _contact, points_m)
+
+            with timer("scatterers_deformed"):
+                deformed = deformed_field_of_view(
+                    scene, pose, displacement, max_displacement, expand=effects.fov_expansion,
+                    inside_probe=lambda points: probe_signed_distance(probe, pose, points) < 0)
+            scatterers = deformed.scatterers
+        else:
+            with timer("scatterers"):
+                scatterers = fetch_field_of_view(scene, pose)
+
+        echoing = scatterers.amplitudes != 0  # anechoic scatterers cost imaging time and add nothing
+        positions_probe = pose.to_probe(scatterers.positions_m[echoing])
+        amplitudes = scatterers.amplitudes[echoing]
+        with timer("imaging"):
+            image = imaging.simulate_image(positions_probe, amplitudes, probe, scene.acquisition, self.preset,
+                                           elevation=effects.elevation, attenuation=effects.attenuation,
+                                           compounding=effects.compounding)
+        stage_seconds = dict(timer.seconds)
+        for name, seconds in image.stage_seconds.items():
+            stage_seconds[f"imaging.{name}"] = seconds
+        return Frame(
+            bmode=image.bmode, envelope=image.envelope, x_m=image.x_m, z_m=image.z_m,
+            angles_rad=image.angles_rad, fs_hz=image.fs_hz,
+            stages=tuple(dict.fromkeys(tuple(timer.seconds) + (tuple(contact.stages) if contact else ()))),
+            stage_seconds=stage_seconds,
+            indentation_m=float(projection.indentation_m) if projection.in_contact else 0.0,
+            contact_force_n=None if contact is None else np.asarray(contact.contact_force_n, dtype=float),
+            contact_area_m2=0.0 if contact is None else float(contact.contact_area_m2),
+            max_displacement_m=max_displacement,
+            scatterers_probe_m=positions_probe, amplitudes=amplitudes, pose=pose,
+            reference_pose=projection.reference_pose, effects=effects, displacement_at=displacement)
+
+    def _contact(self, pose: Pose, projection, effects: Effects, timer: "_StageTimer"):
+        from .contact import solve_contact
+        last = self._last_contact
+        if last is not None and last[0].same_as(pose) and last[1] == effects.friction:
+            timer.seconds["contact_reused"] = 0.0
+            return last[2]
+        with timer("contact"):
+            contact = solve_contact(self._mechanics, self.scene.probe, pose, projection,
+                                    self.scene.friction if effects.friction else None)
+        self._last_contact = (pose, effects.friction, contact)
+        return contact
+
+
+def check_pose_near_phantom(scene: Scene, pose: Pose) -> None:
+    """A probe face far from the phantom is a tracker glitch or a wrong frame, not a scan: reject it."""
+    nearest = np.clip(pose.position_m, scene.box.lower_m, scene.box.upper_m)
+    distance = float(np.linalg.norm(pose.position_m - nearest))
+    if distance > MAX_DISTANCE_FROM_PHANTOM_M:
+        raise PoseError(f"pose.position: got {np.round(pose.position_m * 1e3, 3).tolist()} mm, "
+                        f"{distance * 1e3:.1f} mm from the phantom; expected within "
+                        f"{MAX_DISTANCE_FROM_PHANTOM_M * 1e3:g} mm of it (wrong frame or tracker glitch?)")
+
+
+class _StageTimer:
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, name: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
