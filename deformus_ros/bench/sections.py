@@ -1,0 +1,167 @@
+"""The bench's sections: each returns (rows, notes) for one axis of the accuracy/time trade-off."""
+from __future__ import annotations
+
+import numpy as np
+
+from . import PAPER_TABLE_1, median_seconds
+from ..imaging import simulate_image, warm_up
+from ..metrics import envelope_snr, rayleigh_kl_divergence
+from ..paths import default_scene_path
+from ..pose import tilted_pose_mm
+from ..scatterers import fetch_field_of_view
+from ..scene import load_scene
+
+# The paper's Table 1 pose, in our frame: probe at the surface, tilted 10 deg about its elevation axis.
+TABLE_1_POSE = dict(position_mm=[0, 0, 0], tilt_about_elevation_deg=10)
+# A speckle region away from the vessel and the surface, probe frame (x, z) in metres.
+SPECKLE_REGION_M = ((-14e-3, -6e-3), (4e-3, 19e-3))
+
+
+def _scene(*overrides):
+    return load_scene(default_scene_path(), list(overrides))
+
+
+def _region(image, region=SPECKLE_REGION_M) -> np.ndarray:
+    (x0, x1), (z0, z1) = region
+    cols = (image.x_m > x0) & (image.x_m < x1)
+    rows = (image.z_m > z0) & (image.z_m < z1)
+    return image.envelope[np.ix_(rows, cols)]
+
+
+def _image(scene, scatterers, pose, preset, **effects):
+    positions = pose.to_probe(scatterers.positions_m)
+    return simulate_image(positions, scatterers.amplitudes, scene.probe, scene.acquisition, preset, **effects)
+
+
+def _correlation(a: np.ndarray, b: np.ndarray) -> float:
+    a, b = a.ravel() - a.mean(), b.ravel() - b.mean()
+    return float(a @ b / np.sqrt((a @ a) * (b @ b)))
+
+
+def density(quick: bool):
+    """Paper Table 1: density -> scatterers, KL to Rayleigh, SNR, seconds per frame for each preset."""
+    densities = (5, 20) if quick else (5, 15, 20, 25, 40)
+    presets = ("preview", "fast") if quick else ("preview", "fast", "reference")
+    angles = 3 if quick else 21
+    pose = tilted_pose_mm(**TABLE_1_POSE)
+    rows = []
+    for d in densities:
+        # The paper's counts are density x 645 mm^2: a 1 mm elevation slab over the 30 x 20 mm image.
+        scene = _scene(f"scatterers.density_per_mm3={d}", "acquisition.elevation_slab_mm=1",
+                       f"acquisition.plane_waves={angles}")
+        scatterers = fetch_field_of_view(scene, pose)
+        for preset in presets:
+            warm_up(scene.probe, scene.acquisition, preset)
+            repeats = 1 if preset == "reference" else 3
+            seconds, image = median_seconds(lambda: _image(scene, scatterers, pose, preset), repeats)
+            region = _region(image)
+            paper_kl, paper_s, paper_k = PAPER_TABLE_1[d]
+            rows.append({"density /mm^3": d, "scatterers": len(scatterers), "preset": preset,
+                         "s/frame": seconds, "KL": rayleigh_kl_divergence(region), "SNR": envelope_snr(region),
+                         "paper KL": paper_kl, "paper s/frame": paper_s, "paper scatterers": f"{paper_k}k"})
+    notes = [f"{angles} plane waves, pose = paper Table 1 (10 deg tilt), speckle region x "
+             f"{SPECKLE_REGION_M[0][0] * 1e3:g}..{SPECKLE_REGION_M[0][1] * 1e3:g} mm, depth "
+             f"{SPECKLE_REGION_M[1][0] * 1e3:g}..{SPECKLE_REGION_M[1][1] * 1e3:g} mm; fully developed speckle "
+             "has SNR 1.91.",
+             "Paper times are MATLAB SIMUS on the paper's machine; ours on this one."]
+    return rows, notes
+
+
+def presets(quick: bool):
+    """Imaging presets on the paper configuration: time against envelope correlation to `reference`."""
+    angles = 3 if quick else 21
+    scene = _scene("acquisition.elevation_slab_mm=1", f"acquisition.plane_waves={angles}",
+                   "effects.deformation=off")
+    pose = tilted_pose_mm(**TABLE_1_POSE)
+    scatterers = fetch_field_of_view(scene, pose)
+    images, rows = {}, []
+    for preset in ("reference", "fast", "preview"):
+        compile_s = warm_up(scene.probe, scene.acquisition, preset)
+        repeats = 1 if preset == "reference" else 5
+        seconds, images[preset] = median_seconds(lambda: _image(scene, scatterers, pose, preset), repeats)
+        region = _region(images[preset])
+        rows.append({"preset": preset, "scatterers": len(scatterers), "plane waves": angles, "s/frame": seconds,
+                     "compile s": compile_s,
+                     "envelope corr. to reference": _correlation(images[preset].envelope,
+                                                                 images["reference"].envelope),
+                     "KL": rayleigh_kl_divergence(region), "SNR": envelope_snr(region)})
+    return rows, ["The paper's configuration: L11-5v, +-10 deg, 40 dB, 12.9k scatterers (20 /mm^3, 1 mm slab)."]
+
+
+def _point_image(scene, depth_m, preset):
+    return simulate_image(np.array([[0.0, 0.0, depth_m]]), np.ones(1), scene.probe, scene.acquisition, preset)
+
+
+def _width_6db(image, depth_m) -> float:
+    row = image.envelope[int(np.argmin(np.abs(image.z_m - depth_m)))]
+    above = np.flatnonzero(row >= row.max() / 2)
+    return float(image.x_m[above[-1]] - image.x_m[above[0]] + (image.x_m[1] - image.x_m[0]))
+
+
+def plane_waves(quick: bool):
+    """Compounding: seconds against lumen contrast (CNR) and lateral resolution (-6 dB point width)."""
+    counts = (1, 3, 7) if quick else (1, 3, 7, 11, 21)
+    pose = tilted_pose_mm([0, 0, 0])
+    rows = []
+    for n in counts:
+        scene = _scene(f"acquisition.plane_waves={n}", "effects.deformation=off")
+        scatterers = fetch_field_of_view(scene, pose)
+        warm_up(scene.probe, scene.acquisition, "fast")
+        seconds, image = median_seconds(lambda: _image(scene, scatterers, pose, "fast"), 1 if quick else 3)
+        vessel_depth = -scene.inclusions[0].center_m[2]
+        lumen = _region(image, ((-1.2e-3, 1.2e-3), (vessel_depth - 1.2e-3, vessel_depth + 1.2e-3)))
+        tissue = _region(image, ((-9e-3, -5e-3), (vessel_depth - 2e-3, vessel_depth + 2e-3)))
+        cnr = abs(tissue.mean() - lumen.mean()) / np.sqrt(tissue.var() + lumen.var())
+        width = _width_6db(_point_image(scene, 10e-3, "fast"), 10e-3)
+        rows.append({"plane waves": n, "s/frame": seconds, "lumen CNR": float(cnr),
+                     "lateral -6 dB width mm (10 mm deep)": width * 1e3})
+    return rows, ["Preset fast, full 5 mm elevation slab, untilted probe over the vessel."]
+
+
+def mesh_levels(quick: bool):
+    from .fem import mesh_level_rows
+    return mesh_level_rows(quick)
+
+
+def effects(quick: bool):
+    from .effects import effect_rows
+    return effect_rows(quick)
+
+
+SECTIONS = [("Scatterer density (paper Table 1)", density), ("Imaging presets", presets),
+            ("Plane waves", plane_waves), ("FEM mesh level", mesh_levels), ("Effects", effects)]
+
+
+def plot_tradeoffs(results: dict, path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    s = results["sections"]
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6), dpi=110)
+    dens = s["Scatterer density (paper Table 1)"]["rows"]
+    for preset in dict.fromkeys(r["preset"] for r in dens):
+        pts = [(r["s/frame"], r["KL"]) for r in dens if r["preset"] == preset]
+        axes[0].plot(*zip(*pts), "o-", label=preset)
+    axes[0].set(title="density: KL to Rayleigh (lower = better)", ylabel="KL")
+    pre = s["Imaging presets"]["rows"]
+    axes[1].plot([r["s/frame"] for r in pre], [r["envelope corr. to reference"] for r in pre], "o")
+    for r in pre:
+        axes[1].annotate(r["preset"], (r["s/frame"], r["envelope corr. to reference"]))
+    axes[1].set(title="presets: correlation to reference", ylabel="correlation")
+    pw = s["Plane waves"]["rows"]
+    axes[2].plot([r["s/frame"] for r in pw], [r["lumen CNR"] for r in pw], "o-")
+    axes[2].set(title="plane waves: lumen CNR", ylabel="CNR")
+    mesh = s["FEM mesh level"]["rows"]
+    if mesh and "frame ms" in mesh[0]:
+        axes[3].plot([r["frame ms"] / 1e3 for r in mesh], [r["vessel diff. to finest mm"] for r in mesh], "o-")
+        for r in mesh:
+            axes[3].annotate(r["level"], (r["frame ms"] / 1e3, r["vessel diff. to finest mm"]))
+    axes[3].set(title="mesh: vessel displacement error (mm)", ylabel="mm")
+    for ax in axes:
+        ax.set_xscale("log")
+        ax.set_xlabel("seconds per frame")
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
