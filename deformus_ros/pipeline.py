@@ -117,6 +117,7 @@ class Simulator:
         effects = resolve_effects(scene, projection.in_contact)
 
         contact = None
+        contact_stages: tuple[str, ...] = ()
         displacement = None
         max_displacement = 0.0
         if effects.deformation:
@@ -124,6 +125,8 @@ class Simulator:
                 with timer("fem_precompute"):
                     self.mechanics()
             contact = self._contact(pose, projection, effects, timer)
+            if "contact_reused" not in timer.seconds:
+                contact_stages = tuple(contact.stages)
             mechanics = self._mechanics
             from .contact import displacement_at, max_displacement_in_box
             from .scatterers import field_of_view_box
@@ -158,7 +161,7 @@ class Simulator:
         return Frame(
             bmode=image.bmode, envelope=image.envelope, x_m=image.x_m, z_m=image.z_m,
             angles_rad=image.angles_rad, fs_hz=image.fs_hz,
-            stages=tuple(dict.fromkeys(tuple(timer.seconds) + (tuple(contact.stages) if contact else ()))),
+            stages=tuple(dict.fromkeys(tuple(timer.seconds) + contact_stages)),
             stage_seconds=stage_seconds,
             indentation_m=float(projection.indentation_m) if projection.in_contact else 0.0,
             contact_force_n=None if contact is None else np.asarray(contact.contact_force_n, dtype=float),

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+import numba
 import numpy as np
 import yaml
 
@@ -222,39 +223,62 @@ def _pixel_centres(span: tuple[float, float], step: float) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------- labels
+_KIND_CODES = {"cylinder": 0, "hollow_cylinder": 1, "sphere": 2, "ellipsoid": 3, "layer": 4}
+
+
 def tissue_labels(scene: Scene, points_m: np.ndarray) -> np.ndarray:
     """Label (index into scene.materials) of the tissue at each point (N x 3, phantom frame, metres).
 
     Inclusions are painted in file order over the background, so a later inclusion overrides an earlier
     one where they overlap. Points outside the box get -1.
     """
-    p = np.asarray(points_m, dtype=float).reshape(-1, 3)
-    labels = np.full(len(p), scene.label_of(scene.background), dtype=np.int32)
+    p = np.ascontiguousarray(np.asarray(points_m, dtype=float).reshape(-1, 3))
+    return _labels_kernel(p, _inclusion_table(scene), scene.label_of(scene.background),
+                          scene.box.lower_m, scene.box.upper_m)
+
+
+def _inclusion_table(scene: Scene) -> np.ndarray:
+    """One row per inclusion: kind, centre, axis, half length, radii, semi-axes, layer z range, labels."""
+    rows = []
     for inc in scene.inclusions:
-        for mask, tissue in _inclusion_masks(inc, p):
-            labels[mask] = scene.label_of(tissue)
-    labels[~scene.box.contains(p)] = -1
+        rows.append([_KIND_CODES[inc.kind], *inc.center_m, *inc.axis, inc.length_m / 2, inc.outer_radius_m,
+                     inc.inner_radius_m, *(inc.semi_axes_m if inc.kind == "ellipsoid" else (1.0, 1.0, 1.0)),
+                     inc.top_z_m, inc.bottom_z_m, scene.label_of(inc.tissue),
+                     scene.label_of(inc.inner_tissue) if inc.inner_tissue else -1])
+    return np.array(rows, dtype=float).reshape(-1, 17)
+
+
+@numba.njit(cache=True, parallel=True)
+def _labels_kernel(points, table, background, box_lower, box_upper):
+    labels = np.empty(len(points), dtype=np.int32)
+    for n in numba.prange(len(points)):
+        x, y, z = points[n, 0], points[n, 1], points[n, 2]
+        if (x < box_lower[0] or x > box_upper[0] or y < box_lower[1] or y > box_upper[1]
+                or z < box_lower[2] or z > box_upper[2]):
+            labels[n] = -1
+            continue
+        label = background
+        for row in table:
+            kind = int(row[0])
+            dx, dy, dz = x - row[1], y - row[2], z - row[3]
+            if kind <= 1:
+                along = dx * row[4] + dy * row[5] + dz * row[6]
+                rx, ry, rz = dx - along * row[4], dy - along * row[5], dz - along * row[6]
+                radial2 = rx * rx + ry * ry + rz * rz
+                if abs(along) <= row[7] and radial2 < row[8] * row[8]:
+                    label = int(row[15])
+                    if kind == 1 and radial2 < row[9] * row[9]:
+                        label = int(row[16])
+            elif kind == 2:
+                if dx * dx + dy * dy + dz * dz < row[8] * row[8]:
+                    label = int(row[15])
+            elif kind == 3:
+                if (dx / row[10]) ** 2 + (dy / row[11]) ** 2 + (dz / row[12]) ** 2 < 1.0:
+                    label = int(row[15])
+            elif row[14] <= z <= row[13]:
+                label = int(row[15])
+        labels[n] = label
     return labels
-
-
-def _inclusion_masks(inc: Inclusion, p: np.ndarray) -> list[tuple[np.ndarray, str]]:
-    c = np.asarray(inc.center_m)
-    if inc.kind in ("cylinder", "hollow_cylinder"):
-        a = np.asarray(inc.axis)
-        along = (p - c) @ a
-        radial = np.linalg.norm((p - c) - np.outer(along, a), axis=1)
-        within = np.abs(along) <= inc.length_m / 2
-        outer = within & (radial < inc.outer_radius_m)
-        if inc.kind == "cylinder":
-            return [(outer, inc.tissue)]
-        return [(outer, inc.tissue), (within & (radial < inc.inner_radius_m), inc.inner_tissue)]
-    if inc.kind == "sphere":
-        return [(np.linalg.norm(p - c, axis=1) < inc.outer_radius_m, inc.tissue)]
-    if inc.kind == "ellipsoid":
-        return [(np.sum(((p - c) / np.asarray(inc.semi_axes_m)) ** 2, axis=1) < 1.0, inc.tissue)]
-    if inc.kind == "layer":
-        return [((p[:, 2] <= inc.top_z_m) & (p[:, 2] >= inc.bottom_z_m), inc.tissue)]
-    raise AssertionError(inc.kind)
 
 
 # --------------------------------------------------------------------------------------------- loading
@@ -441,6 +465,10 @@ def scene_from_dict(raw: dict, source: str = "<dict>") -> Scene:
                          "linear tetrahedra lock for nu >= 0.49")
 
     ef = _Reader(top.get("effects", "section", {}), "effects", source)
+    # YAML 1.1 reads a bare on/off as true/false; both spellings mean the same here.
+    for e in EFFECT_NAMES:
+        if isinstance(ef.data.get(e), bool):
+            ef.data[e] = "on" if ef.data[e] else "off"
     effects = {e: ef.get(e, "str", "auto", lambda v: v in EFFECT_VALUES, f"one of {EFFECT_VALUES}")
                for e in EFFECT_NAMES}
     ef.done()
