@@ -17,7 +17,7 @@ import numpy as np
 from . import imaging
 from .deformation import deformed_field_of_view
 from .pose import Pose, PoseError
-from .scatterers import fetch_box, fetch_field_of_view
+from .scatterers import fetch_box, fetch_field_of_view, field_of_view_box
 from .scene import PRESETS, Scene, SceneError
 
 # A pose whose probe-face centre is further than this from the phantom cannot be a scan of it.
@@ -74,6 +74,16 @@ class Frame:
     displacement_at: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
 
 
+@dataclass(frozen=True)
+class Deformation:
+    projection: object  # backprojection.BackProjection
+    effects: Effects
+    contact: object | None  # contact.ContactResult, None when nothing deformed
+    contact_stages: tuple[str, ...]  # sub-steps the contact solve ran this frame (empty when reused)
+    displacement_at: Callable[[np.ndarray], np.ndarray] | None  # reference points -> displacement
+    max_displacement_m: float
+
+
 class Simulator:
     """One scene, many poses. Heavy state (JIT kernels, the FEM precompute) is built once, lazily."""
 
@@ -106,44 +116,45 @@ class Simulator:
         return self._mechanics
 
     # -------------------------------------------------------------------------------------- per pose
-    def simulate(self, pose: Pose) -> Frame:
-        from .backprojection import back_project, probe_signed_distance
+    def deform(self, pose: Pose, timer: "_StageTimer | None" = None) -> "Deformation":
+        """Stages B and C's mechanics for one pose: back-projection, and the contact solve if it touches."""
+        from .backprojection import back_project
         check_pose_near_phantom(self.scene, pose)
+        timer = timer or _StageTimer()
+        with timer("backprojection"):
+            projection = back_project(self.scene.probe, self.scene.box, pose)
+        effects = resolve_effects(self.scene, projection.in_contact)
+        if not effects.deformation:
+            return Deformation(projection, effects, None, (), None, 0.0)
+        if self._mechanics is None:
+            with timer("fem_precompute"):
+                self.mechanics()
+        contact, fresh = self._contact(pose, projection, effects, timer)
+        mechanics = self._mechanics
+        from .contact import displacement_at, max_displacement_in_box
+        lower, upper = field_of_view_box(self.scene)
+        # Tissue that ends up in the view starts at most about as far away as the probe moved it.
+        reach = projection.indentation_m + 2e-3
+        max_displacement = float(max_displacement_in_box(mechanics, contact, pose, lower - reach, upper + reach))
+
+        def displacement(points_m):
+            return displacement_at(mechanics, contact, points_m)
+
+        return Deformation(projection, effects, contact, tuple(contact.stages) if fresh else (), displacement,
+                           max_displacement)
+
+    def simulate(self, pose: Pose) -> Frame:
+        from .backprojection import probe_signed_distance
         timer = _StageTimer()
         scene, probe = self.scene, self.scene.probe
-
-        with timer("backprojection"):
-            projection = back_project(probe, scene.box, pose)
-        effects = resolve_effects(scene, projection.in_contact)
-
-        contact = None
-        contact_stages: tuple[str, ...] = ()
-        displacement = None
-        max_displacement = 0.0
+        deformation = self.deform(pose, timer)
+        effects, contact = deformation.effects, deformation.contact
         if effects.deformation:
-            if self._mechanics is None:
-                with timer("fem_precompute"):
-                    self.mechanics()
-            contact = self._contact(pose, projection, effects, timer)
-            if "contact_reused" not in timer.seconds:
-                contact_stages = tuple(contact.stages)
-            mechanics = self._mechanics
-            from .contact import displacement_at, max_displacement_in_box
-            from .scatterers import field_of_view_box
-            lower, upper = field_of_view_box(scene)
-            # Tissue reaching the view can come from as far away as the probe moved it.
-            reach = projection.indentation_m + 2e-3
-            max_displacement = float(max_displacement_in_box(mechanics, contact, pose, lower - reach,
-                                                             upper + reach))
-
-            def displacement(points_m, _contact=contact):
-                return displacement_at(mechanics, _contact, points_m)
-
             with timer("scatterers_deformed"):
-                deformed = deformed_field_of_view(
-                    scene, pose, displacement, max_displacement, expand=effects.fov_expansion,
-                    inside_probe=lambda points: probe_signed_distance(probe, pose, points) < 0)
-            scatterers = deformed.scatterers
+                scatterers = deformed_field_of_view(
+                    scene, pose, deformation.displacement_at, deformation.max_displacement_m,
+                    expand=effects.fov_expansion,
+                    inside_probe=lambda points: probe_signed_distance(probe, pose, points) < 0).scatterers
         else:
             with timer("scatterers"):
                 scatterers = fetch_field_of_view(scene, pose)
@@ -158,29 +169,31 @@ class Simulator:
         stage_seconds = dict(timer.seconds)
         for name, seconds in image.stage_seconds.items():
             stage_seconds[f"imaging.{name}"] = seconds
+        projection = deformation.projection
         return Frame(
             bmode=image.bmode, envelope=image.envelope, x_m=image.x_m, z_m=image.z_m,
             angles_rad=image.angles_rad, fs_hz=image.fs_hz,
-            stages=tuple(dict.fromkeys(tuple(timer.seconds) + contact_stages)),
+            stages=tuple(dict.fromkeys(tuple(timer.seconds) + deformation.contact_stages)),
             stage_seconds=stage_seconds,
             indentation_m=float(projection.indentation_m) if projection.in_contact else 0.0,
             contact_force_n=None if contact is None else np.asarray(contact.contact_force_n, dtype=float),
             contact_area_m2=0.0 if contact is None else float(contact.contact_area_m2),
-            max_displacement_m=max_displacement,
+            max_displacement_m=deformation.max_displacement_m,
             scatterers_probe_m=positions_probe, amplitudes=amplitudes, pose=pose,
-            reference_pose=projection.reference_pose, effects=effects, displacement_at=displacement)
+            reference_pose=projection.reference_pose, effects=effects,
+            displacement_at=deformation.displacement_at)
 
     def _contact(self, pose: Pose, projection, effects: Effects, timer: "_StageTimer"):
         from .contact import solve_contact
         last = self._last_contact
         if last is not None and last[0].same_as(pose) and last[1] == effects.friction:
             timer.seconds["contact_reused"] = 0.0
-            return last[2]
+            return last[2], False
         with timer("contact"):
             contact = solve_contact(self._mechanics, self.scene.probe, pose, projection,
                                     self.scene.friction if effects.friction else None)
         self._last_contact = (pose, effects.friction, contact)
-        return contact
+        return contact, True
 
 
 def check_pose_near_phantom(scene: Scene, pose: Pose) -> None:
