@@ -1,0 +1,167 @@
+"""The paper's validations as functions returning numbers: tests assert on them, the bench prints them.
+
+- Table 2: uniformity (L2-star discrepancy) of the imaged scatterers: deformed with and without field-of-view
+  expansion against the undeformed (SCUS-style) map.
+- Fig. 2: the vessel's centre depth and flattening in the image against indentation.
+- Fig. 3: envelope correlation against elevational offset, with a re-seeded map as the control.
+- Fig. 4: the vessel's lateral shift under an oblique indentation, with and without friction.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .deformation import deformed_field_of_view
+from .pipeline import Simulator
+from .pose import Pose, tilted_pose_mm
+from .scatterers import fetch_field_of_view, field_of_view_box
+
+def unit_cube_discrepancy(points, lower, upper) -> float:
+    from scipy.stats import qmc
+    return float(qmc.discrepancy((points - lower) / (upper - lower), method="L2-star"))
+
+
+def image_correlation(a, b) -> float:
+    a, b = a.ravel() - a.mean(), b.ravel() - b.mean()
+    return float(a @ b / np.sqrt((a @ a) * (b @ b)))
+
+
+# Uniformity is measured where the map should be homogeneous: beside the vessel, over the whole depth.
+UNIFORMITY_LATERAL_M = (-15e-3, -5e-3)
+
+
+def _uniformity_window(scene):
+    lower, upper = field_of_view_box(scene)
+    lower, upper = lower.copy(), upper.copy()
+    lower[0], upper[0] = UNIFORMITY_LATERAL_M
+    return lower, upper
+
+
+def _window_points(scene, pose: Pose, positions_m):
+    lower, upper = _uniformity_window(scene)
+    probe = pose.to_probe(positions_m)
+    return probe[np.all((probe >= lower) & (probe <= upper), axis=1)], lower, upper
+
+
+@dataclass(frozen=True)
+class UniformityRow:
+    density_per_mm3: float
+    undeformed: float  # SCUS-style: the map fetched at the pose, nothing moved
+    deformed: float  # ours: deformed, with field-of-view expansion
+    deformed_without_expansion: float
+    void_depth_m: float  # depth below the probe face down to which the ablation left no scatterer
+
+
+def uniformity(simulator: Simulator, pose: Pose) -> UniformityRow:
+    """Table 2 at one density: discrepancy of the scatterers in the (homogeneous part of the) view."""
+    from .backprojection import probe_signed_distance
+    scene = simulator.scene
+    deformation = simulator.deform(pose)
+    if deformation.displacement_at is None:
+        raise ValueError("uniformity needs a pose in contact with the tissue")
+
+    def deformed(expand: bool):
+        return deformed_field_of_view(
+            scene, pose, deformation.displacement_at, deformation.max_displacement_m, expand=expand,
+            inside_probe=lambda p: probe_signed_distance(scene.probe, pose, p) < 0).scatterers.positions_m
+
+    values = {}
+    for name, positions in (("undeformed", fetch_field_of_view(scene, pose).positions_m),
+                            ("deformed", deformed(True)), ("ablated", deformed(False))):
+        points, lower, upper = _window_points(scene, pose, positions)
+        values[name] = unit_cube_discrepancy(points, lower, upper)
+        if name == "ablated":
+            void_depth = float(points[:, 2].min() - lower[2]) if len(points) else float(upper[2] - lower[2])
+    return UniformityRow(scene.scatterers.density_per_m3 * 1e-9, values["undeformed"], values["deformed"],
+                         values["ablated"], void_depth)
+
+
+@dataclass(frozen=True)
+class VesselSection:
+    indentation_m: float
+    centre_depth_m: float  # depth of the vessel's centre below the probe face (image row)
+    width_m: float  # lateral extent of the wall's mid-line ring
+    height_m: float  # axial extent
+
+    @property
+    def flattening(self) -> float:
+        return self.width_m / self.height_m
+
+
+def vessel_ring(scene, points: int = 120) -> np.ndarray:
+    """Points on the mid-line of the vessel wall in the plane y = 0 (reference configuration)."""
+    vessel = next(inc for inc in scene.inclusions if inc.kind == "hollow_cylinder")
+    radius = (vessel.inner_radius_m + vessel.outer_radius_m) / 2
+    angle = np.linspace(0, 2 * np.pi, points, endpoint=False)
+    axis = np.asarray(vessel.axis)
+    across = np.cross(axis, [0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    across /= np.linalg.norm(across)
+    up = np.cross(across, axis)
+    return np.asarray(vessel.center_m) + radius * (np.outer(np.cos(angle), across) + np.outer(np.sin(angle), up))
+
+
+def vessel_section(simulator: Simulator, pose: Pose, *, deform: bool = True, image_pose: Pose | None = None
+                   ) -> VesselSection:
+    """Where the vessel appears in the image at `image_pose` (default: `pose`), after the tissue deforms
+    under the probe at `pose` (or stays rigid with `deform=False`)."""
+    ring = vessel_ring(simulator.scene)
+    deformation = simulator.deform(pose)
+    moved = ring + deformation.displacement_at(ring) if deform and deformation.displacement_at else ring
+    probe = (image_pose or pose).to_probe(moved)
+    return VesselSection(deformation.projection.indentation_m, float(probe[:, 2].mean()),
+                         float(np.ptp(probe[:, 0])), float(np.ptp(probe[:, 2])))
+
+
+def indentation_series(simulator: Simulator, depths_mm=(0.5, 1, 2, 3, 4)) -> dict[str, list[VesselSection]]:
+    """Fig. 2 over an untilted probe centred above the vessel: ours, SCUS-style rigid at the pose, and
+    back-projection only (rigid, imaged at the reference pose)."""
+    centre = np.asarray(simulator.scene.inclusions[0].center_m)
+    series = {"deformed": [], "rigid at pose (SCUS)": [], "back-projection only": []}
+    for depth in depths_mm:
+        pose = tilted_pose_mm([centre[0] * 1e3, centre[1] * 1e3, -depth])
+        series["deformed"].append(vessel_section(simulator, pose))
+        series["rigid at pose (SCUS)"].append(vessel_section(simulator, pose, deform=False))
+        reference = simulator.deform(pose).projection.reference_pose
+        series["back-projection only"].append(vessel_section(simulator, pose, deform=False, image_pose=reference))
+    return series
+
+
+def friction_shift(simulator: Simulator, frictionless: Simulator, tilt_deg: float = 20.0,
+                   indentation_mm: float = 3.0) -> dict[str, float]:
+    """Fig. 4: the vessel's lateral (phantom x) shift under an oblique indentation along the probe's
+    normal, with the scene's friction and without. Both simulators must share one scene geometry."""
+    centre = np.asarray(simulator.scene.inclusions[0].center_m)
+    touching = tilted_pose_mm([centre[0] * 1e3, 0, 5], tilt_about_elevation_deg=tilt_deg)
+    from .backprojection import back_project
+    reference = back_project(simulator.scene.probe, simulator.scene.box, touching).reference_pose
+    pose = reference.moved_to(reference.position_m + reference.beam_direction * indentation_mm * 1e-3)
+    ring = vessel_ring(simulator.scene)
+    shifts = {}
+    for name, sim in (("with friction", simulator), ("frictionless", frictionless)):
+        u = sim.deform(pose).displacement_at(ring)
+        shifts[name] = float(np.mean(u[:, 0]))
+    shifts["probe tangential motion x"] = float(pose.position_m[0] - reference.position_m[0])
+    return shifts
+
+
+def elevational_correlation(simulator: Simulator, pose: Pose, offsets_mm=(0, 0.1, 0.2, 0.3, 0.5, 1.0, 2.0),
+                            reseeded: Simulator | None = None) -> dict[str, list[float]]:
+    """Fig. 3: correlation of each envelope image with the one at offset 0, moving the probe along its
+    elevation axis; `reseeded` (same scene, another seed) gives the control at offset 0."""
+    envelopes = []
+    for offset in offsets_mm:
+        moved = pose.moved_to(pose.position_m + pose.rotation[:, 1] * offset * 1e-3)
+        envelopes.append(simulator.simulate(moved).envelope)
+    result = {"offset mm": list(offsets_mm), "correlation": [image_correlation(envelopes[0], e) for e in envelopes]}
+    if reseeded is not None:
+        result["re-seeded control"] = image_correlation(envelopes[0], reseeded.simulate(pose).envelope)
+    return result
+
+
+def half_correlation_offset_mm(offsets_mm, correlations) -> float:
+    """First offset at which the correlation falls to 0.5 (linear interpolation between samples)."""
+    for (o0, c0), (o1, c1) in zip(zip(offsets_mm, correlations), zip(offsets_mm[1:], correlations[1:])):
+        if c0 >= 0.5 > c1:
+            return float(o0 + (c0 - 0.5) / (c0 - c1) * (o1 - o0))
+    return float("nan")
