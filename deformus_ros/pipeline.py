@@ -129,13 +129,18 @@ class Simulator:
         if self._mechanics is None:
             with timer("fem_precompute"):
                 self.mechanics()
-        contact, fresh = self._contact(pose, projection, effects, timer)
+        from .contact import ContactError, displacement_at, max_displacement_in_box
         mechanics = self._mechanics
-        from .contact import displacement_at, max_displacement_in_box
         lower, upper = field_of_view_box(self.scene)
         # Tissue that ends up in the view starts at most about as far away as the probe moved it.
         reach = projection.indentation_m + 2e-3
-        max_displacement = float(max_displacement_in_box(mechanics, contact, pose, lower - reach, upper + reach))
+        try:
+            contact, fresh = self._contact(pose, projection, effects, timer)
+            max_displacement = float(max_displacement_in_box(mechanics, contact, pose, lower - reach,
+                                                             upper + reach))
+        except ContactError as e:
+            # The pose is well-formed but beyond what the small-strain model represents: reject the frame.
+            raise PoseError(f"pose: {e}") from e
 
         def displacement(points_m):
             return displacement_at(mechanics, contact, points_m)
@@ -173,7 +178,7 @@ class Simulator:
         return Frame(
             bmode=image.bmode, envelope=image.envelope, x_m=image.x_m, z_m=image.z_m,
             angles_rad=image.angles_rad, fs_hz=image.fs_hz,
-            stages=tuple(dict.fromkeys(tuple(timer.seconds) + deformation.contact_stages)),
+            stages=_stage_order(tuple(timer.seconds), deformation.contact_stages),
             stage_seconds=stage_seconds,
             indentation_m=float(projection.indentation_m) if projection.in_contact else 0.0,
             contact_force_n=None if contact is None else np.asarray(contact.contact_force_n, dtype=float),
@@ -194,6 +199,14 @@ class Simulator:
                                     self.scene.friction if effects.friction else None)
         self._last_contact = (pose, effects.friction, contact)
         return contact, True
+
+
+def _stage_order(stages: tuple[str, ...], contact_stages: tuple[str, ...]) -> tuple[str, ...]:
+    """The stages that ran, in order, with the contact solve's own sub-steps where the solve stands."""
+    ordered: list[str] = []
+    for stage in stages:
+        ordered += [stage] + [s for s in contact_stages if s != stage] if stage == "contact" else [stage]
+    return tuple(ordered)
 
 
 def check_pose_near_phantom(scene: Scene, pose: Pose) -> None:

@@ -128,7 +128,7 @@ def _stamp_ns(stamp_s: float, where: str) -> int:
 
 
 def write_yaml(path: str | Path, poses: list[StampedPose]) -> None:
-    items = [{"stamp_s": p.stamp_ns * 1e-9, "position_mm": [round(v * 1e3, 9) for v in p.position_m],
+    items = [{"stamp_s": float(p.stamp_ns * 1e-9), "position_mm": [round(float(v) * 1e3, 9) for v in p.position_m],
               "orientation_wxyz": [float(v) for v in p.orientation_wxyz]} for p in poses]
     Path(path).write_text(yaml.safe_dump({"frame_id": poses[0].frame_id if poses else "tracker",
                                           "poses": items}, sort_keys=False))
@@ -136,28 +136,30 @@ def write_yaml(path: str | Path, poses: list[StampedPose]) -> None:
 
 def paper_indentation_sequence(scene: Scene, frames: int = 5, step_mm: float = 1.0, tilt_deg: float = 30.0,
                                position_jitter: float = 0.03, orientation_jitter_deg: float = 2.0,
-                               seed: int = 7, frame_period_s: float = 0.1) -> list[StampedPose]:
+                               seed: int = 7, frame_period_s: float = 0.1,
+                               vessel_offset_m: float = 4.5e-3) -> list[StampedPose]:
     """The paper's §3.2 motion: the probe tilted about its elevation axis, each frame advancing `step_mm`
     laterally and indenting `step_mm` further along its normal, with hand-like noise: each frame's motion
     scaled by 1 ± `position_jitter` and its orientation perturbed by up to ± `orientation_jitter_deg` about
-    each axis (uniform, fixed seed). Frame 0 starts just touching, placed so that the vessel sits in the
-    image near the end of the face that touches first. Returned in the phantom frame (frame_id 'phantom')."""
+    each axis (uniform, fixed seed). Frame 0 is indented one step. Returned in the phantom frame (frame_id 'phantom')."""
     from .backprojection import back_project
     rng = np.random.default_rng(seed)
     vessel = np.asarray(scene.inclusions[0].center_m) if scene.inclusions else np.array([0, 0, -0.012])
-    # Lateral offset that puts the vessel under the lower (+x in the probe frame) half of the image.
-    untouched = tilted_pose_mm([0, 0, 10], tilt_about_elevation_deg=tilt_deg)
-    lateral = untouched.rotation[:, 0]
-    start = np.array([vessel[0], 0.0, 0.0]) - lateral * 7e-3 * np.sign(lateral[0] or 1)
-    touching = back_project(scene.probe, scene.box, untouched.moved_to(start + [0, 0, 0.02])).reference_pose
+    # A probe tilted by +tilt first touches with its -x end. Starting `vessel_offset_m` on the +x side of the
+    # vessel and advancing along +x keeps the vessel in the image (deep, beside the touching end) while the
+    # touching end slides towards it. A negative tilt mirrors all of this.
+    side = 1.0 if tilt_deg >= 0 else -1.0
+    start = np.array([vessel[0] + side * vessel_offset_m, 0.0, 0.0])
     poses = []
     for k in range(frames):
         scale = 1 + rng.uniform(-position_jitter, position_jitter, size=2)
-        advance = np.array([1.0, 0.0, 0.0]) * step_mm * 1e-3 * k * scale[0]
-        indent = touching.beam_direction * step_mm * 1e-3 * (k + 1) * scale[1]
         angles = rng.uniform(-orientation_jitter_deg, orientation_jitter_deg, size=3)
         jittered = tilted_pose_mm([0, 0, 0], tilt_deg + angles[1], angles[0], angles[2])
-        position = touching.position_m + advance + indent
+        # Push the probe well into the tissue along its beam; back-projection gives its first-contact pose.
+        advanced = start + np.array([side, 0.0, 0.0]) * step_mm * 1e-3 * k * scale[0]
+        touching = back_project(scene.probe, scene.box,
+                                jittered.moved_to(advanced + jittered.beam_direction * 0.01)).reference_pose
+        position = touching.position_m + touching.beam_direction * step_mm * 1e-3 * (k + 1) * scale[1]
         poses.append(StampedPose(int(round(k * frame_period_s * 1e9)), "phantom", tuple(position),
                                  tuple(quaternion_from_rotation(jittered.rotation)), f"demo frame {k}"))
     return poses
