@@ -1,0 +1,161 @@
+"""Stage D benchmark: what each imaging preset costs and how close it stays to the reference.
+
+    .venv/bin/python bench/bench_imaging.py [--quick]
+
+Paper configuration: L11-5v, 21 plane waves over +-10 deg, 40 dB, the 30 x 20 mm crop at 0.1 mm, 12.9k
+scatterers uniform over the crop and a 1 mm elevation slab (the paper's count is 20 / mm^3 over ~1 mm),
+N(0, 1) amplitudes. Per preset:
+median time per frame (JIT compile and per-run tables excluded, reported apart as warm-up), envelope
+correlation to `reference`, and the speckle metrics (KL to the fitted Rayleigh law, envelope SNR) over
+x in +-12 mm, z in 9..11 mm (a band: there is no TGC and the mean varies with depth). Then pymust side by
+side on a reduced configuration (SIMUS + rf2iq + DASMTX per transmit, compounded) against our `reference`
+on the same scatterers, with the envelope correlation.
+Set OPENBLAS_NUM_THREADS=1 (done here unless already set): pymust's timings depend on it.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from deformus_ros import imaging  # noqa: E402
+from deformus_ros.metrics import envelope_snr, rayleigh_kl_divergence  # noqa: E402
+from deformus_ros.scene import load_scene  # noqa: E402
+
+SCENE = Path(__file__).resolve().parent.parent / "config" / "scenes" / "vessel_phantom.yaml"
+PAPER_SCATTERERS = 12900
+MM = 1e-3
+PAPER_SLAB_M = 1e-3
+
+
+def scatterers(acquisition, n: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    half_slab = PAPER_SLAB_M / 2
+    pos = np.stack([rng.uniform(*acquisition.crop_x_m, n), rng.uniform(-half_slab, half_slab, n),
+                    rng.uniform(*acquisition.crop_z_m, n)], axis=1)
+    return pos, rng.standard_normal(n)
+
+
+def _speckle_region(acquisition, envelope):
+    rows = (acquisition.z_m >= 9 * MM) & (acquisition.z_m <= 11 * MM)
+    cols = np.abs(acquisition.x_m) <= 12 * MM
+    return envelope[np.ix_(rows, cols)]
+
+
+def _correlation(a, b) -> float:
+    return float(np.corrcoef(np.ravel(a), np.ravel(b))[0, 1])
+
+
+def _timed(fn, repeats: int):
+    times, result = [], None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        result = fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times), times, result
+
+
+def presets_on_paper_configuration(quick: bool) -> dict:
+    scene = load_scene(SCENE)
+    probe, acq = scene.probe, scene.acquisition
+    pos, rc = scatterers(acq, PAPER_SCATTERERS)
+    repeats = {"reference": 1 if quick else 3, "fast": 3 if quick else 7, "preview": 5 if quick else 15}
+    rows, reference_env = {}, None
+    for preset in ("reference", "fast", "preview"):
+        warm = imaging.warm_up(probe, acq, preset)
+        median, times, image = _timed(lambda: imaging.simulate_image(pos, rc, probe, acq, preset), repeats[preset])
+        if preset == "reference":
+            reference_env = image.envelope
+        region = _speckle_region(acq, image.envelope)
+        rows[preset] = {"seconds_per_frame": median, "runs": times, "warm_up_seconds": warm,
+                        "stage_seconds": image.stage_seconds,
+                        "correlation_to_reference": _correlation(image.envelope, reference_env),
+                        "rayleigh_kl": rayleigh_kl_divergence(region), "envelope_snr": envelope_snr(region)}
+    return {"scatterers": PAPER_SCATTERERS, "plane_waves": acq.n_plane_waves, "presets": rows}
+
+
+def pymust_side_by_side(quick: bool) -> dict:
+    import pymust
+
+    scene = load_scene(SCENE)
+    probe = scene.probe
+    n_scat, n_angles = (500, 2) if quick else (2000, 3)
+    acq = dataclasses.replace(scene.acquisition, n_plane_waves=n_angles)
+    pos, rc = scatterers(acq, n_scat, seed=1)
+    param = pymust.getparam("L11-5v")
+    param.fs = acq.sampling_factor * param.fc
+    param.attenuation = acq.attenuation_db_cm_mhz
+    param.c = acq.speed_of_sound_m_s
+    xx, zz = np.meshgrid(acq.x_m, acq.z_m)
+    simus_s = das_s = 0.0
+    iq_sum = 0
+    for angle in acq.steering_angles_rad:
+        delays = pymust.txdelay(param, angle)
+        t = time.perf_counter()
+        rf, _ = pymust.simus(*(v.reshape(1, -1) for v in (pos[:, 0], pos[:, 1], pos[:, 2], rc)), delays,
+                             param.copy())
+        simus_s += time.perf_counter() - t
+        t = time.perf_counter()
+        das_param = param.copy()
+        das_param.fnumber = acq.receive_f_number
+        das = pymust.dasmtx(1j * np.array(rf.shape), xx, zz, delays, das_param, "linear")
+        iq = pymust.rf2iq(rf, param.copy())
+        iq_sum = iq_sum + (das @ iq.flatten(order="F")).reshape(xx.shape, order="F")
+        das_s += time.perf_counter() - t
+    imaging.warm_up(probe, acq, "reference")
+    ours_s, _, image = _timed(lambda: imaging.simulate_image(pos, rc, probe, acq, "reference"), 1 if quick else 3)
+    fast_s, _, fast = _timed(lambda: imaging.simulate_image(pos, rc, probe, acq, "fast"), 3)
+    envelope = np.abs(iq_sum)
+    return {"scatterers": n_scat, "plane_waves": n_angles, "pymust_simus_seconds": simus_s,
+            "pymust_beamform_seconds": das_s, "reference_seconds": ours_s,
+            "reference_rf_seconds": image.stage_seconds["rf"], "fast_seconds": fast_s,
+            "ratio_pymust_to_reference": (simus_s + das_s) / ours_s,
+            "ratio_simus_to_reference_rf": simus_s / image.stage_seconds["rf"],
+            "ratio_pymust_to_fast": (simus_s + das_s) / fast_s,
+            "envelope_correlation_reference_pymust": _correlation(image.envelope, envelope),
+            "envelope_correlation_fast_pymust": _correlation(fast.envelope, envelope)}
+
+
+def run(quick: bool = False) -> dict:
+    """Both parts of the benchmark; the dict `deformus bench` reports (seconds, correlations, metrics)."""
+    return {"openblas_threads": os.environ.get("OPENBLAS_NUM_THREADS"), "cpu_count": os.cpu_count(),
+            "paper": presets_on_paper_configuration(quick), "pymust": pymust_side_by_side(quick)}
+
+
+def print_report(result: dict) -> None:
+    paper = result["paper"]
+    print(f"Paper configuration: {paper['scatterers']} scatterers, {paper['plane_waves']} plane waves, "
+          f"OPENBLAS_NUM_THREADS={result['openblas_threads']}, {result['cpu_count']} CPUs")
+    print(f"{'preset':<10} {'s/frame':>9} {'warm-up s':>10} {'corr ref':>9} {'KL':>7} {'SNR':>6}   runs (s)")
+    for name, row in paper["presets"].items():
+        runs = " ".join(f"{t:.3f}" for t in row["runs"])
+        print(f"{name:<10} {row['seconds_per_frame']:>9.3f} {row['warm_up_seconds']:>10.2f} "
+              f"{row['correlation_to_reference']:>9.4f} {row['rayleigh_kl']:>7.4f} "
+              f"{row['envelope_snr']:>6.3f}   {runs}")
+    pm = result["pymust"]
+    print(f"\npymust side by side: {pm['scatterers']} scatterers, {pm['plane_waves']} plane waves")
+    print(f"  pymust simus {pm['pymust_simus_seconds']:.2f} s + rf2iq/dasmtx {pm['pymust_beamform_seconds']:.2f} s"
+          f" | ours reference {pm['reference_seconds']:.3f} s (RF {pm['reference_rf_seconds']:.3f} s),"
+          f" fast {pm['fast_seconds']:.3f} s")
+    print(f"  speed-up: reference x{pm['ratio_pymust_to_reference']:.0f} (simus vs our RF "
+          f"x{pm['ratio_simus_to_reference_rf']:.0f}), fast x{pm['ratio_pymust_to_fast']:.0f}")
+    print(f"  envelope correlation to pymust: reference {pm['envelope_correlation_reference_pymust']:.4f}, "
+          f"fast {pm['envelope_correlation_fast_pymust']:.4f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats and a smaller pymust comparison")
+    print_report(run(parser.parse_args().quick))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,186 @@
+"""Stage D (imaging): the reference preset against pymust SIMUS, the faster presets against the reference,
+geometry of point targets, speckle statistics, determinism and edge cases."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from deformus_ros import imaging
+from deformus_ros.metrics import FULLY_DEVELOPED_SPECKLE_SNR, envelope_snr, rayleigh_kl_divergence
+
+MM = 1e-3
+
+
+def correlation(a, b) -> float:
+    return float(np.corrcoef(np.ravel(a), np.ravel(b))[0, 1])
+
+
+def normalised_inner(a, b) -> float:
+    """Normalised correlation without mean removal, as for zero-mean RF."""
+    return float(np.sum(a * b) / np.sqrt(np.sum(a * a) * np.sum(b * b)))
+
+
+@pytest.fixture(scope="module")
+def probe(scene):
+    return scene.probe
+
+
+@pytest.fixture(scope="module")
+def small_acq(scene):
+    """The paper's acquisition reduced to two plane waves at the extreme steering angles and a 12 x 10 mm
+    crop (fast enough for pymust)."""
+    return dataclasses.replace(scene.acquisition, n_plane_waves=2, crop_x_m=(-6 * MM, 6 * MM),
+                               crop_z_m=(1 * MM, 11 * MM))
+
+
+def speckle(rng, n, x_mm, z_mm, y_mm=(-2.5, 2.5)):
+    pos = np.stack([rng.uniform(*x_mm, n), rng.uniform(*y_mm, n), rng.uniform(*z_mm, n)], axis=1) * MM
+    return pos, rng.standard_normal(n)
+
+
+@pytest.fixture(scope="module")
+def pymust_case(probe, small_acq):
+    """400 scatterers (3-D) and what pymust makes of them: SIMUS RF per transmit, and the compounded envelope
+    of its plane-wave chain (rf2iq -> dasmtx, linear, the same f-number -> sum over transmits)."""
+    pymust = pytest.importorskip("pymust")
+    pos, rc = speckle(np.random.default_rng(3), 400, (-7, 7), (0.5, 12))
+    param = pymust.getparam("L11-5v")
+    param.fs = small_acq.sampling_factor * param.fc
+    param.attenuation = small_acq.attenuation_db_cm_mhz
+    param.c = small_acq.speed_of_sound_m_s
+    xx, zz = np.meshgrid(small_acq.x_m, small_acq.z_m)
+    rf, iq_sum = [], 0
+    for angle in small_acq.steering_angles_rad:
+        delays = pymust.txdelay(param, angle)
+        sig, spectrum = pymust.simus(*(v.reshape(1, -1) for v in (pos[:, 0], pos[:, 1], pos[:, 2], rc)), delays,
+                                     param.copy())
+        n_freq = spectrum.shape[0]
+        n_fft = int(np.ceil(param.fs / 2 / param.fc * (n_freq - 1)))
+        rf.append((sig, n_fft, n_fft * 2 * param.fc / (n_freq - 1)))  # RF, its irfft length, its true rate
+        das_param = param.copy()
+        das_param.fnumber = small_acq.receive_f_number
+        das = pymust.dasmtx(1j * np.array(sig.shape), xx, zz, delays, das_param, "linear")
+        iq = pymust.rf2iq(sig, param.copy())
+        iq_sum = iq_sum + (das @ iq.flatten(order="F")).reshape(xx.shape, order="F")
+    return pos, rc, rf, np.abs(iq_sum)
+
+
+def test_reference_rf_matches_pymust_simus(pymust_case, probe, small_acq):
+    pos, rc, rf, _ = pymust_case
+    for angle, (sig, n_fft, rate) in zip(small_acq.steering_angles_rad, rf):
+        ours = imaging.simulate_rf(pos, rc, probe, small_acq, [angle], fs_hz=rate, n_samples=sig.shape[0])[0]
+        assert normalised_inner(ours, sig) >= 0.99
+        # same amplitude: pymust's RF is ours over its irfft length (within 5 %)
+        assert np.sum(ours * sig) / np.sum(sig * sig) / n_fft == pytest.approx(1.0, abs=0.05)
+
+
+def test_reference_envelope_matches_pymust_chain(pymust_case, probe, small_acq):
+    pos, rc, _, envelope = pymust_case
+    image = imaging.simulate_image(pos, rc, probe, small_acq, "reference")
+    assert correlation(image.envelope, envelope) >= 0.99
+
+
+def test_reference_2d_rf_matches_pymust(probe, small_acq):
+    pymust = pytest.importorskip("pymust")
+    pos, rc = speckle(np.random.default_rng(4), 300, (-6, 6), (1, 10))
+    param = pymust.getparam("L11-5v")
+    param.fs = small_acq.sampling_factor * param.fc
+    param.attenuation = small_acq.attenuation_db_cm_mhz
+    angle = small_acq.steering_angles_rad[1]
+    sig, spectrum = pymust.simus(pos[:, 0].reshape(1, -1), pos[:, 2].reshape(1, -1), rc.reshape(1, -1),
+                                 pymust.txdelay(param, angle), param.copy())
+    rate = int(np.ceil(param.fs / 2 / param.fc * (spectrum.shape[0] - 1))) * 2 * param.fc / (spectrum.shape[0] - 1)
+    ours = imaging.simulate_rf(pos, rc, probe, small_acq, [angle], elevation=False, fs_hz=rate,
+                               n_samples=sig.shape[0])[0]
+    assert normalised_inner(ours, sig) >= 0.99
+
+
+def test_fast_and_preview_correlate_with_reference(probe, small_acq):
+    acq = dataclasses.replace(small_acq, n_plane_waves=5, crop_x_m=(-8 * MM, 8 * MM), crop_z_m=(0.0, 14 * MM))
+    pos, rc = speckle(np.random.default_rng(5), 3000, (-9, 9), (0, 15))
+    reference = imaging.simulate_image(pos, rc, probe, acq, "reference").envelope
+    assert correlation(imaging.simulate_image(pos, rc, probe, acq, "fast").envelope, reference) >= 0.9
+    assert correlation(imaging.simulate_image(pos, rc, probe, acq, "preview").envelope, reference) >= 0.75
+
+
+@pytest.mark.parametrize("preset", ["reference", "fast", "preview"])
+def test_point_target_at_its_pixel_for_any_steering(probe, small_acq, preset):
+    acq = dataclasses.replace(small_acq, n_plane_waves=3)
+    target = np.array([[2.03 * MM, 0.0, 7.02 * MM]])
+    for compounding in (True, False):
+        image = imaging.simulate_image(target, [1.0], probe, acq, preset, compounding=compounding)
+        row, col = np.unravel_index(np.argmax(image.envelope), image.envelope.shape)
+        assert abs(image.z_m[row] - target[0, 2]) <= acq.pixel_size_m
+        assert abs(image.x_m[col] - target[0, 0]) <= acq.pixel_size_m
+    # each steered wave alone puts the target at the same place
+    for angle in acq.steering_angles_rad:
+        single = dataclasses.replace(acq, n_plane_waves=1, steering_min_rad=angle, steering_max_rad=angle)
+        env = imaging.simulate_image(target, [1.0], probe, single, preset).envelope
+        row, col = np.unravel_index(np.argmax(env), env.shape)
+        assert abs(acq.z_m[row] - target[0, 2]) <= acq.pixel_size_m
+        assert abs(acq.x_m[col] - target[0, 0]) <= acq.pixel_size_m
+
+
+def test_image_grid_and_bmode(probe, small_acq):
+    pos, rc = speckle(np.random.default_rng(6), 500, (-6, 6), (1, 11))
+    image = imaging.simulate_image(pos, rc, probe, small_acq, "fast")
+    assert image.envelope.shape == image.bmode.shape == (len(small_acq.z_m), len(small_acq.x_m))
+    assert image.envelope.dtype == np.float32 and image.bmode.dtype == np.uint8
+    np.testing.assert_array_equal(image.x_m, small_acq.x_m)
+    np.testing.assert_array_equal(image.z_m, small_acq.z_m)
+    dr = small_acq.dynamic_range_db
+    expected = np.clip(255 * (20 * np.log10(image.envelope / image.envelope.max()) + dr) / dr, 0, 255).astype(np.uint8)
+    np.testing.assert_array_equal(image.bmode, expected)
+    assert image.bmode.max() == 255 and image.fs_hz == small_acq.sampling_factor * probe.center_frequency_hz
+    assert {"rf", "beamform", "envelope"} <= set(image.stage_seconds)
+
+
+@pytest.mark.parametrize("preset", ["reference", "fast", "preview"])
+def test_deterministic(probe, small_acq, preset):
+    pos, rc = speckle(np.random.default_rng(7), 400, (-6, 6), (1, 11))
+    first = imaging.simulate_image(pos, rc, probe, small_acq, preset)
+    second = imaging.simulate_image(pos, rc, probe, small_acq, preset)
+    assert first.envelope.tobytes() == second.envelope.tobytes()
+
+
+@pytest.mark.parametrize("preset", ["reference", "fast", "preview"])
+def test_empty_input_gives_black_image(probe, small_acq, preset):
+    image = imaging.simulate_image(np.empty((0, 3)), np.empty(0), probe, small_acq, preset)
+    assert image.envelope.shape == (len(small_acq.z_m), len(small_acq.x_m))
+    assert not image.envelope.any() and not image.bmode.any()
+
+
+def test_speckle_is_fully_developed(probe, scene):
+    """Many scatterers per resolution cell (1000 / mm^2 in the image plane, 2-D): Rayleigh statistics.
+    (Real reflectivities need that many: with fewer the I/Q is not circular and the SNR falls below 1.91;
+    at the paper's 20 / mm^3 over the 5 mm slab it is 1.35-1.8, lowest near the elevation focus.)"""
+    acq = dataclasses.replace(scene.acquisition, crop_x_m=(-4 * MM, 4 * MM), crop_z_m=(7 * MM, 13 * MM))
+    pos, rc = speckle(np.random.default_rng(8), 1000 * 10 * 8, (-5, 5), (6, 14), (0, 0))
+    env = imaging.simulate_image(pos, rc, probe, acq, "fast", elevation=False).envelope
+    region = env[5:-5, 5:-5]
+    assert envelope_snr(region) == pytest.approx(FULLY_DEVELOPED_SPECKLE_SNR, abs=0.1)
+    assert rayleigh_kl_divergence(region) < 0.02
+    # a handful of scatterers per cell is visibly not fully developed
+    sparse = imaging.simulate_image(pos[:2000], rc[:2000], probe, acq, "fast", elevation=False).envelope
+    assert envelope_snr(sparse[5:-5, 5:-5]) < 1.8
+
+
+def test_switches_change_the_image(probe, small_acq):
+    pos, rc = speckle(np.random.default_rng(9), 400, (-6, 6), (1, 11))
+    base = imaging.simulate_image(pos, rc, probe, small_acq, "fast").envelope
+    for switch in ("elevation", "attenuation", "compounding"):
+        other = imaging.simulate_image(pos, rc, probe, small_acq, "fast", **{switch: False})
+        assert not np.array_equal(other.envelope, base), switch
+    single = imaging.simulate_image(pos, rc, probe, small_acq, "fast", compounding=False)
+    np.testing.assert_array_equal(single.angles_rad, [0.0])
+
+
+def test_bad_arguments(probe, small_acq):
+    with pytest.raises(ValueError, match="preset"):
+        imaging.simulate_image(np.zeros((1, 3)), [1.0], probe, small_acq, "ultra")
+    with pytest.raises(ValueError, match="amplitudes"):
+        imaging.simulate_image(np.zeros((2, 3)), [1.0], probe, small_acq, "fast")
+
+
+def test_warm_up_returns_seconds(probe, small_acq):
+    assert imaging.warm_up(probe, small_acq, "fast") > 0
