@@ -13,20 +13,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from .deformation import deformed_field_of_view
+from .metrics import image_correlation, unit_cube_discrepancy
 from .pipeline import Simulator
 from .pose import Pose, tilted_pose_mm
 from .scatterers import fetch_field_of_view, field_of_view_box
 
-def unit_cube_discrepancy(points, lower, upper) -> float:
-    from scipy.stats import qmc
-    return float(qmc.discrepancy((points - lower) / (upper - lower), method="L2-star"))
-
-
-def image_correlation(a, b) -> float:
-    a, b = a.ravel() - a.mean(), b.ravel() - b.mean()
-    return float(a @ b / np.sqrt((a @ a) * (b @ b)))
-
-
+# Speckle beside the vessel and below the surface layer, probe frame (x, z) in metres.
+SPECKLE_REGION_M = ((-14e-3, -5e-3), (4e-3, 19e-3))
 # Uniformity is measured where the map should be homogeneous: beside the vessel, over the whole depth.
 UNIFORMITY_LATERAL_M = (-15e-3, -5e-3)
 
@@ -149,14 +142,24 @@ def elevational_correlation(simulator: Simulator, pose: Pose, offsets_mm=(0, 0.1
                             reseeded: Simulator | None = None) -> dict[str, list[float]]:
     """Fig. 3: correlation of each envelope image with the one at offset 0, moving the probe along its
     elevation axis; `reseeded` (same scene, another seed) gives the control at offset 0."""
-    envelopes = []
+    speckle = []
     for offset in offsets_mm:
         moved = pose.moved_to(pose.position_m + pose.rotation[:, 1] * offset * 1e-3)
-        envelopes.append(simulator.simulate(moved).envelope)
-    result = {"offset mm": list(offsets_mm), "correlation": [image_correlation(envelopes[0], e) for e in envelopes]}
+        speckle.append(speckle_pattern(simulator.simulate(moved)))
+    result = {"offset mm": list(offsets_mm), "correlation": [image_correlation(speckle[0], e) for e in speckle]}
     if reseeded is not None:
-        result["re-seeded control"] = image_correlation(envelopes[0], reseeded.simulate(pose).envelope)
+        result["re-seeded control"] = image_correlation(speckle[0], speckle_pattern(reseeded.simulate(pose)))
     return result
+
+
+def speckle_pattern(frame, region_m=SPECKLE_REGION_M) -> np.ndarray:
+    """The envelope in a homogeneous region beside the vessel, each row divided by its mean: what is left
+    is speckle, without the depth profile (focusing, attenuation) that every image shares."""
+    (x0, x1), (z0, z1) = region_m
+    rows = (frame.z_m > z0) & (frame.z_m < z1)
+    cols = (frame.x_m > x0) & (frame.x_m < x1)
+    region = frame.envelope[np.ix_(rows, cols)].astype(float)
+    return region / region.mean(axis=1, keepdims=True)
 
 
 def half_correlation_offset_mm(offsets_mm, correlations) -> float:

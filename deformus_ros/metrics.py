@@ -50,3 +50,20 @@ def rayleigh_kl_divergence(envelope_samples, bins: int = RAYLEIGH_KL_BINS) -> fl
     q = np.diff(cdf)
     nonzero = p > 0
     return float(np.sum(p[nonzero] * np.log(p[nonzero] / q[nonzero])))
+
+
+def image_correlation(a, b) -> float:
+    """Normalised (Pearson) correlation coefficient of two images of the same shape."""
+    a = np.asarray(a, dtype=float).ravel()
+    b = np.asarray(b, dtype=float).ravel()
+    a, b = a - a.mean(), b - b.mean()
+    return float(a @ b / math.sqrt(float(a @ a) * float(b @ b)))
+
+
+def unit_cube_discrepancy(points, lower, upper) -> float:
+    """L2-star discrepancy (scipy.stats.qmc, method 'L2-star', unsquared) of points in the box
+    [lower, upper], scaled to the unit cube. For n iid uniform points in 3-D its square averages
+    (2^-3 - 3^-3) / n. Cost grows as n^2: keep n to some 10^4."""
+    from scipy.stats import qmc
+    lower, upper = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
+    return float(qmc.discrepancy((np.asarray(points) - lower) / (upper - lower), method="L2-star"))

@@ -58,3 +58,17 @@ def test_table2_expansion_keeps_the_map_uniform_and_its_ablation_leaves_a_void(s
     assert row.deformed_without_expansion / row.undeformed > 1.8
     # The void sits under the probe face and is about as deep as the tissue was pushed (3 mm indentation).
     assert 1.5e-3 < row.void_depth_m < 3.5e-3
+
+
+def test_fig3_speckle_decorrelates_with_elevational_offset_and_reseeding_kills_it(simulator, scene_path):
+    reseeded = _sharing(simulator, scene_path, [f"seed={simulator.scene.seed + 1}"])
+    pose = tilted_pose_mm([0, 0, -3])
+    result = experiments.elevational_correlation(simulator, pose, offsets_mm=(0, 0.2, 0.5, 1.0, 2.0),
+                                                 reseeded=reseeded)
+    correlation = result["correlation"]
+    assert correlation[0] == pytest.approx(1.0)
+    assert all(a > b for a, b in zip(correlation, correlation[1:])), correlation
+    assert correlation[-1] < 0.3
+    assert abs(result["re-seeded control"]) < 0.1
+    half = experiments.half_correlation_offset_mm(result["offset mm"], correlation)
+    assert 0.1 < half < 2.0

@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import PAPER_TABLE_1, median_seconds
+from ..experiments import SPECKLE_REGION_M
 from ..imaging import simulate_image, warm_up
 from ..metrics import envelope_snr, rayleigh_kl_divergence
 from ..paths import default_scene_path
@@ -13,8 +14,6 @@ from ..scene import load_scene
 
 # The paper's Table 1 pose, in our frame: probe at the surface, tilted 10 deg about its elevation axis.
 TABLE_1_POSE = dict(position_mm=[0, 0, 0], tilt_about_elevation_deg=10)
-# A speckle region away from the vessel and the surface, probe frame (x, z) in metres.
-SPECKLE_REGION_M = ((-14e-3, -6e-3), (4e-3, 19e-3))
 
 
 def _scene(*overrides):
@@ -31,11 +30,6 @@ def _region(image, region=SPECKLE_REGION_M) -> np.ndarray:
 def _image(scene, scatterers, pose, preset, **effects):
     positions = pose.to_probe(scatterers.positions_m)
     return simulate_image(positions, scatterers.amplitudes, scene.probe, scene.acquisition, preset, **effects)
-
-
-def _correlation(a: np.ndarray, b: np.ndarray) -> float:
-    a, b = a.ravel() - a.mean(), b.ravel() - b.mean()
-    return float(a @ b / np.sqrt((a @ a) * (b @ b)))
 
 
 def density(quick: bool):
@@ -65,27 +59,6 @@ def density(quick: bool):
              "has SNR 1.91.",
              "Paper times are MATLAB SIMUS on the paper's machine; ours on this one."]
     return rows, notes
-
-
-def presets(quick: bool):
-    """Imaging presets on the paper configuration: time against envelope correlation to `reference`."""
-    angles = 3 if quick else 21
-    scene = _scene("acquisition.elevation_slab_mm=1", f"acquisition.plane_waves={angles}",
-                   "effects.deformation=off")
-    pose = tilted_pose_mm(**TABLE_1_POSE)
-    scatterers = fetch_field_of_view(scene, pose)
-    images, rows = {}, []
-    for preset in ("reference", "fast", "preview"):
-        compile_s = warm_up(scene.probe, scene.acquisition, preset)
-        repeats = 1 if preset == "reference" else 5
-        seconds, images[preset] = median_seconds(lambda: _image(scene, scatterers, pose, preset), repeats)
-        region = _region(images[preset])
-        rows.append({"preset": preset, "scatterers": len(scatterers), "plane waves": angles, "s/frame": seconds,
-                     "compile s": compile_s,
-                     "envelope corr. to reference": _correlation(images[preset].envelope,
-                                                                 images["reference"].envelope),
-                     "KL": rayleigh_kl_divergence(region), "SNR": envelope_snr(region)})
-    return rows, ["The paper's configuration: L11-5v, +-10 deg, 40 dB, 12.9k scatterers (20 /mm^3, 1 mm slab)."]
 
 
 def _point_image(scene, depth_m, preset):
@@ -128,8 +101,29 @@ def effects(quick: bool):
     return effect_rows(quick)
 
 
+def presets(quick: bool):
+    from .imaging import preset_rows
+    return preset_rows(quick)
+
+
+def pymust(quick: bool):
+    from .imaging import pymust_rows
+    return pymust_rows(quick)
+
+
+def latency(quick: bool):
+    from .latency import run
+    result = run(quick)
+    keys = ("preset", "mode", "pose_rate_hz", "image_rate_hz", "latency_p50_ms", "latency_p95_ms", "drop_rate",
+            "poses_received", "poses_dropped")
+    return [{k: result[k] for k in keys}], [
+        "The node as its own process (console script), tracker and viewer in the bench process, "
+        f"{result['seconds']:g} s of a 30 Hz pose stream sweeping +-8 mm with 0-3 mm indentation."]
+
+
 SECTIONS = [("Scatterer density (paper Table 1)", density), ("Imaging presets", presets),
-            ("Plane waves", plane_waves), ("FEM mesh level", mesh_levels), ("Effects", effects)]
+            ("pymust side by side", pymust),
+            ("Plane waves", plane_waves), ("FEM mesh level", mesh_levels), ("Effects", effects), ("Node latency", latency)]
 
 
 def plot_tradeoffs(results: dict, path) -> None:

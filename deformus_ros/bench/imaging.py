@@ -1,6 +1,6 @@
 """Stage D benchmark: what each imaging preset costs and how close it stays to the reference.
 
-    .venv/bin/python bench/bench_imaging.py [--quick]
+    .venv/bin/python -m deformus_ros.bench.imaging [--quick]   (also a section of `deformus bench`)
 
 Paper configuration: L11-5v, 21 plane waves over +-10 deg, 40 dB, the 30 x 20 mm crop at 0.1 mm, 12.9k
 scatterers uniform over the crop and a 1 mm elevation slab (the paper's count is 20 / mm^3 over ~1 mm),
@@ -22,15 +22,15 @@ import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 from deformus_ros import imaging  # noqa: E402
-from deformus_ros.metrics import envelope_snr, rayleigh_kl_divergence  # noqa: E402
+from deformus_ros.metrics import envelope_snr, image_correlation, rayleigh_kl_divergence  # noqa: E402
+from deformus_ros.paths import default_scene_path  # noqa: E402
 from deformus_ros.scene import load_scene  # noqa: E402
 
-SCENE = Path(__file__).resolve().parent.parent / "config" / "scenes" / "vessel_phantom.yaml"
+SCENE = default_scene_path()
 PAPER_SCATTERERS = 12900
 MM = 1e-3
 PAPER_SLAB_M = 1e-3
@@ -48,10 +48,6 @@ def _speckle_region(acquisition, envelope):
     rows = (acquisition.z_m >= 9 * MM) & (acquisition.z_m <= 11 * MM)
     cols = np.abs(acquisition.x_m) <= 12 * MM
     return envelope[np.ix_(rows, cols)]
-
-
-def _correlation(a, b) -> float:
-    return float(np.corrcoef(np.ravel(a), np.ravel(b))[0, 1])
 
 
 def _timed(fn, repeats: int):
@@ -77,7 +73,7 @@ def presets_on_paper_configuration(quick: bool) -> dict:
         region = _speckle_region(acq, image.envelope)
         rows[preset] = {"seconds_per_frame": median, "runs": times, "warm_up_seconds": warm,
                         "stage_seconds": image.stage_seconds,
-                        "correlation_to_reference": _correlation(image.envelope, reference_env),
+                        "correlation_to_reference": image_correlation(image.envelope, reference_env),
                         "rayleigh_kl": rayleigh_kl_divergence(region), "envelope_snr": envelope_snr(region)}
     return {"scatterers": PAPER_SCATTERERS, "plane_waves": acq.n_plane_waves, "presets": rows}
 
@@ -120,8 +116,8 @@ def pymust_side_by_side(quick: bool) -> dict:
             "ratio_pymust_to_reference": (simus_s + das_s) / ours_s,
             "ratio_simus_to_reference_rf": simus_s / image.stage_seconds["rf"],
             "ratio_pymust_to_fast": (simus_s + das_s) / fast_s,
-            "envelope_correlation_reference_pymust": _correlation(image.envelope, envelope),
-            "envelope_correlation_fast_pymust": _correlation(fast.envelope, envelope)}
+            "envelope_correlation_reference_pymust": image_correlation(image.envelope, envelope),
+            "envelope_correlation_fast_pymust": image_correlation(fast.envelope, envelope)}
 
 
 def run(quick: bool = False) -> dict:
@@ -159,3 +155,29 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
+
+
+def preset_rows(quick: bool):
+    """`deformus bench` section: presets on the paper configuration."""
+    paper = presets_on_paper_configuration(quick)
+    rows = [{"preset": name, "scatterers": paper["scatterers"], "plane waves": paper["plane_waves"],
+             "s/frame": row["seconds_per_frame"], "warm-up s": row["warm_up_seconds"],
+             "envelope corr. to reference": row["correlation_to_reference"], "KL": row["rayleigh_kl"],
+             "SNR": row["envelope_snr"]} for name, row in paper["presets"].items()]
+    return rows, ["The paper's configuration: L11-5v, 21 plane waves over +-10 deg, 40 dB, 12.9k scatterers over "
+                  "the 30 x 20 mm crop and a 1 mm slab; speckle band x +-12 mm, depth 9..11 mm."]
+
+
+def pymust_rows(quick: bool):
+    """`deformus bench` section: pymust's SIMUS + DAS against ours on the same scatterers."""
+    pm = pymust_side_by_side(quick)
+    rows = [{"implementation": "pymust simus + rf2iq + dasmtx",
+             "s/frame": pm["pymust_simus_seconds"] + pm["pymust_beamform_seconds"],
+             "speed-up": 1.0, "envelope corr. to pymust": 1.0},
+            {"implementation": "ours, reference", "s/frame": pm["reference_seconds"],
+             "speed-up": pm["ratio_pymust_to_reference"],
+             "envelope corr. to pymust": pm["envelope_correlation_reference_pymust"]},
+            {"implementation": "ours, fast", "s/frame": pm["fast_seconds"], "speed-up": pm["ratio_pymust_to_fast"],
+             "envelope corr. to pymust": pm["envelope_correlation_fast_pymust"]}]
+    return rows, [f"{pm['scatterers']} scatterers, {pm['plane_waves']} plane waves, OPENBLAS_NUM_THREADS="
+                  f"{os.environ.get('OPENBLAS_NUM_THREADS')}; run side by side in one process."]

@@ -4,7 +4,7 @@ The node runs as its own process (the console script), the tracker/viewer in thi
 them. Latency = arrival of the image here - the pose's header.stamp (set from the system clock when the pose
 is published). Drop rate = poses the node dropped (realtime: replaced before simulated) / poses received.
 
-    .venv/bin/python bench/bench_latency.py [--quick] [--seconds S] [--simulator module:callable]
+    .venv/bin/python -m deformus_ros.bench.latency [--quick] [--seconds S] [--simulator module:callable]
 """
 from __future__ import annotations
 
