@@ -20,19 +20,14 @@ from .scatterers import fetch_field_of_view, field_of_view_box
 
 # Speckle beside the vessel and below the surface layer, probe frame (x, z) in metres.
 SPECKLE_REGION_M = ((-14e-3, -5e-3), (4e-3, 19e-3))
-# Uniformity is measured where the map should be homogeneous: beside the vessel, over the whole depth.
-UNIFORMITY_LATERAL_M = (-15e-3, -5e-3)
+# Uniformity is measured where the map should be homogeneous: either side of the vessel, whole depth.
+UNIFORMITY_WINDOWS_LATERAL_M = ((-15e-3, -5e-3), (5e-3, 15e-3))
 
 
-def _uniformity_window(scene):
+def _window_points(scene, pose: Pose, positions_m, lateral_m):
     lower, upper = field_of_view_box(scene)
     lower, upper = lower.copy(), upper.copy()
-    lower[0], upper[0] = UNIFORMITY_LATERAL_M
-    return lower, upper
-
-
-def _window_points(scene, pose: Pose, positions_m):
-    lower, upper = _uniformity_window(scene)
+    lower[0], upper[0] = lateral_m
     probe = pose.to_probe(positions_m)
     return probe[np.all((probe >= lower) & (probe <= upper), axis=1)], lower, upper
 
@@ -46,28 +41,40 @@ class UniformityRow:
     void_depth_m: float  # depth below the probe face down to which the ablation left no scatterer
 
 
-def uniformity(simulator: Simulator, pose: Pose) -> UniformityRow:
-    """Table 2 at one density: discrepancy of the scatterers in the (homogeneous part of the) view."""
+def uniformity(simulator: Simulator, poses: list[Pose]) -> UniformityRow:
+    """Table 2 at one density: discrepancy of the scatterers in the homogeneous parts of the view, as the
+    root mean square over windows and poses. One window's squared discrepancy scatters about as widely as
+    its mean, so a comparison needs many independent stretches of the map (poses along the vessel)."""
     from .backprojection import probe_signed_distance
     scene = simulator.scene
-    deformation = simulator.deform(pose)
-    if deformation.displacement_at is None:
-        raise ValueError("uniformity needs a pose in contact with the tissue")
+    squares: dict[str, list[float]] = {"undeformed": [], "deformed": [], "ablated": []}
+    void_depths = []
+    for pose in poses:
+        deformation = simulator.deform(pose)
+        if deformation.displacement_at is None:
+            raise ValueError("uniformity needs poses in contact with the tissue")
 
-    def deformed(expand: bool):
-        return deformed_field_of_view(
-            scene, pose, deformation.displacement_at, deformation.max_displacement_m, expand=expand,
-            inside_probe=lambda p: probe_signed_distance(scene.probe, pose, p) < 0).scatterers.positions_m
+        def deformed(expand: bool):
+            return deformed_field_of_view(
+                scene, pose, deformation.displacement_at, deformation.max_displacement_m, expand=expand,
+                inside_probe=lambda p: probe_signed_distance(scene.probe, pose, p) < 0).scatterers.positions_m
 
-    values = {}
-    for name, positions in (("undeformed", fetch_field_of_view(scene, pose).positions_m),
-                            ("deformed", deformed(True)), ("ablated", deformed(False))):
-        points, lower, upper = _window_points(scene, pose, positions)
-        values[name] = unit_cube_discrepancy(points, lower, upper)
-        if name == "ablated":
-            void_depth = float(points[:, 2].min() - lower[2]) if len(points) else float(upper[2] - lower[2])
-    return UniformityRow(scene.scatterers.density_per_m3 * 1e-9, values["undeformed"], values["deformed"],
-                         values["ablated"], void_depth)
+        for name, positions in (("undeformed", fetch_field_of_view(scene, pose).positions_m),
+                                ("deformed", deformed(True)), ("ablated", deformed(False))):
+            for lateral in UNIFORMITY_WINDOWS_LATERAL_M:
+                points, lower, upper = _window_points(scene, pose, positions, lateral)
+                squares[name].append(unit_cube_discrepancy(points, lower, upper) ** 2)
+                if name == "ablated":
+                    void_depths.append(float(points[:, 2].min() - lower[2]) if len(points)
+                                       else float(upper[2] - lower[2]))
+    rms = {k: float(np.sqrt(np.mean(v))) for k, v in squares.items()}
+    return UniformityRow(scene.scatterers.density_per_m3 * 1e-9, rms["undeformed"], rms["deformed"],
+                         rms["ablated"], float(np.mean(void_depths)))
+
+
+def poses_along_vessel(depth_mm: float, offsets_mm=(-14, -10, -6, -2, 2, 6, 10, 14)) -> list[Pose]:
+    """Untilted probes indented `depth_mm`, centred over the vessel at several positions along it (y)."""
+    return [tilted_pose_mm([0, y, -depth_mm]) for y in offsets_mm]
 
 
 @dataclass(frozen=True)

@@ -53,7 +53,7 @@ def test_fig4_friction_shifts_the_vessel_along_the_probe_motion(simulator, scene
 @pytest.mark.parametrize("density", [5, 20])
 def test_table2_expansion_keeps_the_map_uniform_and_its_ablation_leaves_a_void(simulator, scene_path, density):
     sim = _sharing(simulator, scene_path, [f"scatterers.density_per_mm3={density}", "acquisition.elevation_slab_mm=1"])
-    row = experiments.uniformity(sim, tilted_pose_mm([0, 0, -3]))
+    row = experiments.uniformity(sim, experiments.poses_along_vessel(3.0))
     assert row.deformed / row.undeformed <= 1.3
     assert row.deformed_without_expansion / row.undeformed > 1.8
     # The void sits under the probe face and is about as deep as the tissue was pushed (3 mm indentation).
