@@ -1,0 +1,141 @@
+"""Stage B: the rigid probe's geometry and the back-projection to the pose of first contact.
+
+The probe body is a rounded rectangular cuboid in the probe frame: x in +-face_length/2, y in
++-face_width/2, z in [-body_height, 0] (the face at z = 0, the body above it), every edge and corner rounded
+with the fillet radius. Its lower surface, seen along the beam (+z), is a height field z = h(x, y): flat
+(h = 0) over the face shrunk by the fillet, a quarter circle over the fillet. Contact uses that height
+field; `probe_signed_distance` is the exact distance to the same body.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .pose import Pose
+from .scene import Box, Probe
+
+# A probe whose beam is within this of horizontal cannot be moved back along it to first contact.
+MIN_BEAM_DOWNWARD = 1e-6
+# The reference contact point is searched on a grid when the probe hangs over the phantom's edge;
+# the grid is refined until its spacing is below this.
+EDGE_SEARCH_RESOLUTION_M = 1e-8
+
+
+@dataclass(frozen=True)
+class BackProjection:
+    pose: Pose  # the current pose (P, R)
+    reference_pose: Pose  # (P', R): moved back along the beam to first contact
+    indentation_m: float  # |P - P'|; 0 when not in contact
+    in_contact: bool
+    contact_point_m: np.ndarray  # first-contact point on the undeformed top surface (phantom frame)
+
+    def rigid_displacement(self, points_m: np.ndarray) -> np.ndarray:
+        """u(x) = P + R R'^T (x - P') - x for points x (N x 3) rigidly attached to the probe at P'."""
+        x = np.asarray(points_m, dtype=float).reshape(-1, 3)
+        r, r_ref = self.pose.rotation, self.reference_pose.rotation
+        return self.pose.position_m + (x - self.reference_pose.position_m) @ (r @ r_ref.T).T - x
+
+
+def probe_signed_distance(probe: Probe, pose: Pose, points_m: np.ndarray) -> np.ndarray:
+    """Signed distance (m) from phantom-frame points (N x 3) to the probe body: negative inside."""
+    q = pose.to_probe(np.asarray(points_m, dtype=float).reshape(-1, 3))
+    half = np.array([probe.face_length_m / 2, probe.face_width_m / 2, probe.body_height_m / 2])
+    r = probe.fillet_radius_m
+    d = np.abs(q - np.array([0.0, 0.0, -half[2]])) - (half - r)
+    outside = np.linalg.norm(np.maximum(d, 0.0), axis=1)
+    return outside + np.minimum(d.max(axis=1), 0.0) - r
+
+
+def lower_surface(probe: Probe, x_m: np.ndarray, y_m: np.ndarray):
+    """The probe's lower surface over probe-frame (x, y): height h (probe z, <= 0), outward unit normal in
+    the probe frame (N x 3), and whether (x, y) lies under the face at all (outside it, h is -inf)."""
+    r = probe.fillet_radius_m
+    qx = np.maximum(np.abs(x_m) - (probe.face_length_m / 2 - r), 0.0)
+    qy = np.maximum(np.abs(y_m) - (probe.face_width_m / 2 - r), 0.0)
+    rho2 = qx * qx + qy * qy
+    under = (np.abs(x_m) <= probe.face_length_m / 2) & (np.abs(y_m) <= probe.face_width_m / 2) & (rho2 <= r * r)
+    rise = np.sqrt(np.maximum(r * r - rho2, 0.0))
+    height = np.where(under, rise - r, -np.inf)
+    if r > 0:
+        normal = np.stack([np.sign(x_m) * qx, np.sign(y_m) * qy, rise], axis=-1) / r
+    else:
+        normal = np.broadcast_to(np.array([0.0, 0.0, 1.0]), (*np.shape(x_m), 3)).copy()
+    return height, normal, under
+
+
+def back_project(probe: Probe, box: Box, pose: Pose) -> BackProjection:
+    """Move the probe back along its beam until it only just touches the undeformed top surface z = 0
+    (restricted to the phantom's top face). Poses that do not reach the surface, point sideways or upwards,
+    or lie entirely beside the phantom give `in_contact=False`."""
+    rotation = pose.rotation
+    beam = rotation[:, 2]
+    no_contact = BackProjection(pose, pose, 0.0, False, np.full(3, np.nan))
+    if beam[2] > -MIN_BEAM_DOWNWARD:
+        return no_contact
+    best = _deepest_point_unconstrained(probe, pose)
+    if not _on_top_face(box, best[1]):
+        best = _deepest_point_on_top_face(probe, box, pose)
+        if best is None:
+            return no_contact
+    indentation, contact_point = best
+    if not indentation > 0.0:
+        return no_contact
+    reference = Pose(pose.position_m - indentation * beam, rotation)
+    return BackProjection(pose, reference, float(indentation), True, contact_point)
+
+
+def _overlap(probe: Probe, pose: Pose, x_m: np.ndarray, y_m: np.ndarray):
+    """How far the probe must move back along the beam to clear the surface point under probe (x, y), and
+    that surface point (phantom frame). The point is where the beam line through the lower surface meets
+    the plane z = 0."""
+    rotation, position = pose.rotation, pose.position_m
+    height, _, under = lower_surface(probe, x_m, y_m)
+    # probe-frame depth of the plane z = 0 below (x, y): (R p + P)_z = 0
+    z_plane = (-position[2] - rotation[2, 0] * x_m - rotation[2, 1] * y_m) / rotation[2, 2]
+    overlap = np.where(under, height - z_plane, -np.inf)
+    surface_point = pose.to_phantom(np.stack([x_m, y_m, z_plane], axis=-1))
+    return overlap, surface_point
+
+
+def _deepest_point_unconstrained(probe: Probe, pose: Pose):
+    """The lower surface's point deepest below z = 0, in closed form: where the fillet's slope cancels
+    the tilt of the plane (on the flat face when the probe is untilted: the face centre)."""
+    rotation = pose.rotation
+    slope = np.array([rotation[2, 0], rotation[2, 1]]) / rotation[2, 2]
+    r = probe.fillet_radius_m
+    rho = r * slope / np.sqrt(1.0 + slope @ slope)
+    core = np.array([probe.face_length_m / 2 - r, probe.face_width_m / 2 - r])
+    xy = np.where(slope != 0.0, np.sign(slope) * (core + np.abs(rho)), 0.0)
+    overlap, point = _overlap(probe, pose, xy[:1], xy[1:])
+    return float(overlap[0]), point[0]
+
+
+def _on_top_face(box: Box, point_m: np.ndarray, slack: float = 0.0) -> bool:
+    return bool(abs(point_m[0]) <= box.size_x_m / 2 + slack and abs(point_m[1]) <= box.size_y_m / 2 + slack)
+
+
+def _deepest_point_on_top_face(probe: Probe, box: Box, pose: Pose):
+    """The deepest overlap over the part of the face that lies above the phantom's top face: a concave
+    function over a convex region, maximised on a grid that is refined around its best point."""
+    half_x, half_y = probe.face_length_m / 2, probe.face_width_m / 2
+    lo, hi = np.array([-half_x, -half_y]), np.array([half_x, half_y])
+    counts = (201, 41)
+    best = None
+    for _ in range(40):
+        gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], counts[0]), np.linspace(lo[1], hi[1], counts[1]))
+        overlap, points = _overlap(probe, pose, gx.ravel(), gy.ravel())
+        on_top = (np.abs(points[:, 0]) <= box.size_x_m / 2) & (np.abs(points[:, 1]) <= box.size_y_m / 2)
+        overlap = np.where(on_top, overlap, -np.inf)
+        k = int(np.argmax(overlap))
+        if not np.isfinite(overlap[k]):
+            return best
+        best = (float(overlap[k]), points[k])
+        step = (hi - lo) / (np.array(counts) - 1)
+        if step.max() < EDGE_SEARCH_RESOLUTION_M:
+            break
+        centre = np.array([gx.ravel()[k], gy.ravel()[k]])
+        lo = np.maximum(centre - 4 * step, [-half_x, -half_y])
+        hi = np.minimum(centre + 4 * step, [half_x, half_y])
+        counts = (41, 41)
+    return best

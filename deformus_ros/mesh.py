@@ -1,0 +1,263 @@
+"""Stage A: the conforming tetrahedral mesh of the phantom (gmsh OCC), refined under the probe's reach.
+
+The box and its inclusions are fragmented into conforming volumes, so a 1 mm vessel wall is meshed as a
+wall rather than staircased. Each tetrahedron's material is the tissue at its centroid (`tissue_labels`);
+void tissues (a lumen) are not meshed. The result is cached on disk by the scene's geometry hash, so a
+second start reads a file instead of meshing.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .paths import cache_dir
+from .scene import Inclusion, Scene, tissue_labels
+
+MESH_FORMAT_VERSION = 2
+# (element size under the reach, element size far from it), metres. The reach is the top-surface window
+# the probe can touch; everything the imaging sees lies below it.
+LEVEL_SIZES_M = {"coarse": (2.5e-3, 12e-3), "default": (1.5e-3, 9e-3), "fine": (1.0e-3, 7e-3)}
+REFINE_DEPTH_M = 20e-3  # the image is 20 mm deep by default; the vessel sits at 12 mm
+GRADING_LAYERS = 4  # elements of one size before the size doubles, going away from the reach
+RIM_REFINEMENT, RIM_LAYERS = 4, 3
+FAR_SIZE_FRACTION = 8  # far from the reach, elements may grow to 1/8 of the box (large validation blocks)
+ELEMENTS_PER_CIRCLE = 16  # curvature sizing so a 4 mm lumen is round, not a polygon of 6 sides
+TOP_TOLERANCE_M = 1e-9
+
+
+@dataclass(frozen=True)
+class MeshQuality:
+    """Element quality as gmsh's gamma (inscribed / circumscribed radius, normalised: 1 = regular)."""
+    n_nodes: int
+    n_tets: int
+    min_gamma: float
+    p01_gamma: float  # 1st percentile
+    median_gamma: float
+    n_poor: int  # gamma < 0.1
+    min_volume_m3: float
+    size_under_reach_m: float
+    size_far_m: float
+    seconds: float
+
+    def summary(self) -> str:
+        return (f"{self.n_nodes} nodes, {self.n_tets} tets, gamma min {self.min_gamma:.3f} "
+                f"p1 {self.p01_gamma:.3f} median {self.median_gamma:.3f}, {self.n_poor} below 0.1, "
+                f"h {self.size_under_reach_m * 1e3:g}/{self.size_far_m * 1e3:g} mm, {self.seconds:.1f} s")
+
+
+@dataclass(frozen=True)
+class TetMesh:
+    nodes_m: np.ndarray  # (N, 3) phantom frame
+    tets: np.ndarray  # (M, 4) int, positively oriented
+    labels: np.ndarray  # (M,) index into scene.materials
+    quality: MeshQuality
+    key: str  # cache key (scene section hash + mesh options)
+
+    @property
+    def top_nodes(self) -> np.ndarray:
+        """Indices of the nodes on the undeformed top surface z = 0."""
+        return np.flatnonzero(np.abs(self.nodes_m[:, 2]) <= TOP_TOLERANCE_M)
+
+
+def mesh_key(scene: Scene, embed_circles_m: tuple = ()) -> str:
+    base = scene.section_hash("phantom", "inclusions", "materials", "mesh", "probe")
+    if not embed_circles_m:
+        return f"v{MESH_FORMAT_VERSION}-{base}"
+    extra = json.dumps([list(map(float, c)) for c in embed_circles_m])
+    return f"v{MESH_FORMAT_VERSION}-{base}-{hashlib.sha256(extra.encode()).hexdigest()[:8]}"
+
+
+def build_mesh(scene: Scene, *, embed_circles_m: tuple[tuple[float, float, float], ...] = (),
+               use_cache: bool = True) -> TetMesh:
+    """Mesh the scene (or read the cached mesh).
+
+    `embed_circles_m`: circles (centre x, centre y, radius) embedded in the top surface so that the mesh
+    conforms to them, e.g. the edge of a flat punch in a validation test. Not part of the scene, so it is
+    part of the cache key separately.
+    """
+    key = mesh_key(scene, embed_circles_m)
+    path = cache_dir() / f"mesh-{key}.npz"
+    if use_cache and path.is_file():
+        return _load(path, key)
+    mesh = _generate(scene, embed_circles_m, key)
+    if use_cache:
+        _save(path, mesh)
+    return mesh
+
+
+def _save(path: Path, mesh: TetMesh) -> None:
+    # Write to a temporary name first so that a parallel reader never sees half a file.
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
+    os.close(fd)
+    np.savez(tmp, nodes_m=mesh.nodes_m, tets=mesh.tets, labels=mesh.labels,
+             quality=json.dumps(asdict(mesh.quality)))
+    os.replace(tmp, path)
+
+
+def _load(path: Path, key: str) -> TetMesh:
+    with np.load(path) as data:
+        return TetMesh(data["nodes_m"], data["tets"], data["labels"],
+                       MeshQuality(**json.loads(str(data["quality"]))), key)
+
+
+def _generate(scene: Scene, embed_circles_m, key: str) -> TetMesh:
+    import gmsh
+
+    start = time.perf_counter()
+    h_fine, h_far = LEVEL_SIZES_M[scene.mesh.level]
+    box = scene.box
+    lo, hi = box.lower_m, box.upper_m
+    initialised_here = not gmsh.isInitialized()
+    if initialised_here:
+        gmsh.initialize(interruptible=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.option.setNumber("General.NumThreads", 1)  # one thread: the same mesh every time
+        gmsh.model.add(f"phantom-{key}")
+        occ = gmsh.model.occ
+        box_tag = occ.addBox(*lo, *(hi - lo))
+        tools = [(3, t) for inc in scene.inclusions for t in _inclusion_volumes(occ, inc, box)]
+        tools += [(2, occ.addDisk(cx, cy, 0.0, r, r)) for cx, cy, r in embed_circles_m]
+        if tools:
+            occ.fragment([(3, box_tag)], tools)
+        occ.synchronize()
+        _remove_outside(gmsh, lo, hi)
+        rims = [tag for _, tag in gmsh.model.getEntities(1)
+                if any(_is_circle(gmsh, tag, circle) for circle in embed_circles_m)]
+
+        h_far = max(h_far, float(np.max(hi - lo)) / FAR_SIZE_FRACTION)
+        _grade_from_reach(gmsh.model.mesh.field, scene, lo, hi, h_fine, h_far, rims)
+        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", ELEMENTS_PER_CIRCLE)
+        gmsh.option.setNumber("Mesh.MeshSizeMin", h_fine / RIM_REFINEMENT)
+        gmsh.option.setNumber("Mesh.MeshSizeMax", h_far)
+        gmsh.option.setNumber("Mesh.Algorithm3D", 1)
+        gmsh.option.setNumber("Mesh.Optimize", 1)
+        gmsh.model.mesh.generate(3)
+
+        node_tags, coords, _ = gmsh.model.mesh.getNodes()
+        tet_tags, tet_nodes = gmsh.model.mesh.getElementsByType(4)
+        gamma = np.asarray(gmsh.model.mesh.getElementQualities(tet_tags, "gamma"))
+        gmsh.model.remove()
+    finally:
+        if initialised_here:
+            gmsh.finalize()
+
+    index_of = np.zeros(int(node_tags.max()) + 1, dtype=np.int64)
+    index_of[node_tags.astype(np.int64)] = np.arange(len(node_tags))
+    nodes = np.asarray(coords).reshape(-1, 3)
+    tets = index_of[np.asarray(tet_nodes, dtype=np.int64).reshape(-1, 4)]
+    labels = tissue_labels(scene, nodes[tets].mean(axis=1))
+    solid = np.array([not scene.materials[label].void for label in labels]) & (labels >= 0)
+    tets, labels, gamma = tets[solid], labels[solid], gamma[solid]
+    used, tets = np.unique(tets, return_inverse=True)
+    tets = tets.reshape(-1, 4)
+    nodes = nodes[used]
+    nodes[np.abs(nodes[:, 2]) <= TOP_TOLERANCE_M, 2] = 0.0  # the top is exactly z = 0 (contact needs it)
+
+    volume = _signed_volumes(nodes, tets)
+    flip = volume < 0
+    tets[flip] = tets[flip][:, [0, 2, 1, 3]]
+    quality = MeshQuality(
+        n_nodes=len(nodes), n_tets=len(tets), min_gamma=float(gamma.min()),
+        p01_gamma=float(np.percentile(gamma, 1)), median_gamma=float(np.median(gamma)),
+        n_poor=int(np.count_nonzero(gamma < 0.1)), min_volume_m3=float(np.abs(volume).min()),
+        size_under_reach_m=h_fine, size_far_m=h_far, seconds=time.perf_counter() - start)
+    return TetMesh(nodes, tets.astype(np.int64), labels.astype(np.int32), quality, key)
+
+
+def _is_circle(gmsh, curve: int, circle) -> bool:
+    cx, cy, r = circle
+    xmin, ymin, zmin, xmax, ymax, zmax = gmsh.model.getBoundingBox(1, curve)
+    slack = 1e-3 * r
+    return (abs(zmin) < slack and abs(zmax) < slack and abs(xmin - (cx - r)) < slack
+            and abs(xmax - (cx + r)) < slack and abs(ymin - (cy - r)) < slack and abs(ymax - (cy + r)) < slack)
+
+
+def _grade_from_reach(field, scene: Scene, lo, hi, h_fine: float, h_far: float, rims=()) -> None:
+    """Element size h_fine over the reach (down to REFINE_DEPTH_M), doubling every GRADING_LAYERS elements
+    away from it, up to h_far: geometric grading, so a large block costs little beyond its refined part.
+    Embedded circles (a flat punch's rim: a stress singularity the rounded probe does not have) get
+    RIM_REFINEMENT times smaller elements at the rim, graded back to h_fine over RIM_LAYERS fine sizes."""
+    boxes, size, margin = [], h_fine, 0.0
+    if rims:
+        distance = field.add("Distance")
+        field.setNumbers(distance, "CurvesList", list(rims))
+        field.setNumber(distance, "Sampling", 400)
+        threshold = field.add("Threshold")
+        field.setNumber(threshold, "InField", distance)
+        field.setNumber(threshold, "SizeMin", h_fine / RIM_REFINEMENT)
+        field.setNumber(threshold, "SizeMax", h_far)
+        field.setNumber(threshold, "DistMin", 0.0)
+        field.setNumber(threshold, "DistMax", RIM_LAYERS * h_fine)
+        boxes.append(threshold)
+    while True:
+        tag = field.add("Box")
+        field.setNumber(tag, "VIn", min(size, h_far))
+        field.setNumber(tag, "VOut", h_far)
+        field.setNumber(tag, "XMin", max(lo[0], -scene.mesh.reach_x_m - margin))
+        field.setNumber(tag, "XMax", min(hi[0], scene.mesh.reach_x_m + margin))
+        field.setNumber(tag, "YMin", max(lo[1], -scene.mesh.reach_y_m - margin))
+        field.setNumber(tag, "YMax", min(hi[1], scene.mesh.reach_y_m + margin))
+        field.setNumber(tag, "ZMin", max(lo[2], -REFINE_DEPTH_M - margin))
+        field.setNumber(tag, "ZMax", 1.0)
+        field.setNumber(tag, "Thickness", GRADING_LAYERS * size)
+        boxes.append(tag)
+        if size >= h_far:
+            break
+        margin += GRADING_LAYERS * size
+        size *= 2
+    smallest = field.add("Min")
+    field.setNumbers(smallest, "FieldsList", boxes)
+    field.setAsBackgroundMesh(smallest)
+
+
+def _signed_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    a, b, c, d = (nodes[tets[:, k]] for k in range(4))
+    return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6.0
+
+
+def _inclusion_volumes(occ, inc: Inclusion, box) -> list[int]:
+    """OCC volumes of one inclusion; fragmenting with the box makes them conforming. Pieces outside the box
+    (an infinite cylinder runs through the walls) are removed afterwards."""
+    centre = np.asarray(inc.center_m)
+    if inc.kind in ("cylinder", "hollow_cylinder"):
+        axis = np.asarray(inc.axis)
+        span = np.linalg.norm(box.upper_m - box.lower_m)
+        length = min(inc.length_m, 3 * span)
+        base = centre - axis * length / 2
+        radii = [inc.outer_radius_m] + ([inc.inner_radius_m] if inc.kind == "hollow_cylinder" else [])
+        return [occ.addCylinder(*base, *(axis * length), r) for r in radii]
+    if inc.kind == "sphere":
+        return [occ.addSphere(*centre, inc.outer_radius_m)]
+    if inc.kind == "ellipsoid":
+        tag = occ.addSphere(*centre, 1.0)
+        occ.dilate([(3, tag)], *centre, *inc.semi_axes_m)
+        return [tag]
+    if inc.kind == "layer":
+        lo, hi = box.lower_m, box.upper_m
+        return [occ.addBox(lo[0], lo[1], inc.bottom_z_m, hi[0] - lo[0], hi[1] - lo[1],
+                           inc.top_z_m - inc.bottom_z_m)]
+    raise AssertionError(inc.kind)
+
+
+def _remove_outside(gmsh, lo: np.ndarray, hi: np.ndarray) -> None:
+    slack = 1e-3 * float(np.max(hi - lo))  # OCC bounding boxes are padded by its tolerance
+    outside = []
+    for dim, tag in gmsh.model.getEntities(3):
+        xmin, ymin, zmin, xmax, ymax, zmax = gmsh.model.getBoundingBox(dim, tag)
+        if (np.any(np.array([xmin, ymin, zmin]) < lo - slack)
+                or np.any(np.array([xmax, ymax, zmax]) > hi + slack)):
+            outside.append((dim, tag))
+    if outside:
+        gmsh.model.occ.remove(outside, recursive=True)
+        gmsh.model.occ.synchronize()
+

@@ -1,0 +1,180 @@
+"""Stage A mechanics against outside truth: uniaxial compression, Sneddon's flat punch, a full solve."""
+import copy
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+import yaml
+
+from deformus_ros import contact, fem
+from deformus_ros.backprojection import back_project
+from deformus_ros.mesh import build_mesh
+from deformus_ros.pose import tilted_pose_mm
+from deformus_ros.scene import scene_from_dict
+
+
+@pytest.fixture(scope="module", autouse=True)
+def isolated_cache(tmp_path_factory):
+    patch = pytest.MonkeyPatch()
+    patch.setenv("DEFORMUS_CACHE", str(tmp_path_factory.mktemp("fem-cache")))
+    fem._MEMORY.clear()
+    yield
+    fem._MEMORY.clear()
+    patch.undo()
+
+
+def raw_scene(scene_path):
+    with open(scene_path) as f:
+        raw = yaml.safe_load(f)
+    with open(scene_path.parent / raw["probe"]) as f:
+        raw["probe"] = yaml.safe_load(f)
+    return raw
+
+
+def block_scene(scene_path, size_mm, depth_mm, poisson, order, reach_mm, level="default"):
+    raw = copy.deepcopy(raw_scene(scene_path))
+    raw["phantom"].update(size_x_mm=size_mm, size_y_mm=size_mm, depth_mm=depth_mm)
+    raw["inclusions"] = []
+    raw["materials"] = {"soft_tissue": {"youngs_modulus_kPa": 20, "poisson_ratio": poisson}}
+    raw["mesh"] = {"level": level, "element_order": order, "reach_x_mm": reach_mm, "reach_y_mm": reach_mm}
+    return scene_from_dict(raw)
+
+
+class FlatPunch:
+    """A rigid frictionless flat circular punch (or, with a huge radius, a plate) pressed `depth_m` into
+    the surface z = 0 along -z."""
+
+    def __init__(self, radius_m, depth_m):
+        self.radius, self.depth = radius_m, depth_m
+        self.beam = np.array([0.0, 0.0, -1.0])
+
+    def project(self, points):
+        r = np.hypot(points[:, 0], points[:, 1])
+        overlap = np.where(r <= self.radius * (1 + 1e-9), points[:, 2] + self.depth, -np.inf)
+        return overlap, np.broadcast_to(self.beam, points.shape).copy()
+
+    def signed_distance(self, points):
+        radial = np.hypot(points[:, 0], points[:, 1]) - self.radius
+        below = -(points[:, 2] + self.depth)
+        inside = (radial < 0) & (below < 0)
+        return np.where(inside, np.maximum(radial, below),
+                        np.hypot(np.maximum(radial, 0), np.maximum(below, 0)))
+
+
+# ------------------------------------------------------------------------------------------- mesh
+def test_mesh_conforms_to_the_vessel_and_is_cached(scene):
+    mesh = build_mesh(scene)
+    wall = scene.label_of("vessel_wall")
+    lumen = scene.label_of("lumen")
+    assert lumen not in set(mesh.labels.tolist())
+    a, b, c, d = (mesh.nodes_m[mesh.tets[:, k]] for k in range(4))
+    volume = np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6
+    assert volume.min() > 0
+    exact_wall = math.pi * (3e-3 ** 2 - 2e-3 ** 2) * scene.box.size_y_m
+    assert abs(volume[mesh.labels == wall].sum() / exact_wall - 1) < 0.03  # conforming, not staircased
+    assert abs(volume.sum() / (0.06 ** 3 - math.pi * 2e-3 ** 2 * 0.06) - 1) < 0.01
+    assert mesh.quality.min_gamma > 0.1 and mesh.quality.n_poor == 0
+    again = build_mesh(scene)
+    assert np.array_equal(again.nodes_m, mesh.nodes_m) and np.array_equal(again.tets, mesh.tets)
+
+
+# ------------------------------------------------------------------------------------------- truth
+@pytest.mark.parametrize("order", [1, 2])
+def test_uniaxial_compression_is_exact(scene_path, order):
+    """Roller bottom, a rigid plate pushing the whole top down by d: u_z = -d (z + H) / H and lateral
+    expansion nu d / H exactly, so linear and quadratic elements reproduce it to solver precision."""
+    size, depth, poisson, young = 20e-3, 10e-3, 0.3, 20e3
+    scene = block_scene(scene_path, 20, 10, poisson, order, 10, level="coarse")
+    mechanics = fem.precompute(scene, bottom_support="roller")
+    assert len(mechanics.uncondensed_top_points) == 0
+    d = 1e-4
+    result = contact.solve_indenter(mechanics, FlatPunch(1.0, d), np.array([0, 0, -d]), d, None)
+    assert result.converged and result.active.all()
+    u = contact.displacement_field(mechanics, result)
+    x = mechanics.points_m
+    strain = d / depth
+    exact = np.stack([poisson * strain * (x[:, 0] + size / 2), poisson * strain * (x[:, 1] + size / 2),
+                      -strain * (x[:, 2] + depth)], axis=1)
+    assert np.abs(u - exact).max() < 1e-9 * d
+    force = young * strain * size * size
+    assert result.normal_force_n == pytest.approx(force, rel=1e-9)
+    if order == 1:  # P2's nodal forces under a uniform pressure are not area-proportional (vertices: 0)
+        assert np.allclose(result.contact_pressure_pa, young * strain, rtol=1e-7)
+
+
+@pytest.mark.parametrize("poisson", [0.45, 0.499])
+def test_flat_punch_matches_sneddon(scene_path, poisson):
+    """F = 2 E a d / (1 - nu^2) on a half-space; a block 200 radii wide and 100 deep, fixed at the bottom,
+    stands in for it (its finite size alone adds about 1 %). Default level, P2, punch rim embedded."""
+    radius, d, young = 8e-3, 1e-4, 20e3
+    scene = block_scene(scene_path, 1600, 800, poisson, 2, 9)
+    mechanics = fem.precompute(scene, embed_circles_m=((0.0, 0.0, radius),))
+    result = contact.solve_indenter(mechanics, FlatPunch(radius, d), np.array([0, 0, -d]), d, None)
+    sneddon = 2 * young * radius * d / (1 - poisson ** 2)
+    error = result.normal_force_n / sneddon - 1
+    print(f"Sneddon nu={poisson}: FEM {result.normal_force_n:.6g} N, exact {sneddon:.6g} N, {error:+.2%}")
+    assert result.converged and result.min_contact_pressure_pa >= 0
+    assert abs(error) < 0.05
+
+
+# ------------------------------------------------------------------------------------------- solver
+@pytest.fixture(scope="module")
+def coarse_phantom(scene_path):
+    from deformus_ros.scene import load_scene
+    scene = load_scene(scene_path, ["mesh.level=coarse"])
+    return scene, fem.precompute(scene)
+
+
+def test_condensed_solve_equals_full_solve(coarse_phantom):
+    """The same active set on the full sparse system (Lagrange multipliers for u . nu = g on the active
+    nodes) gives the same displacements and contact forces as the condensed compliance."""
+    scene, mechanics = coarse_phantom
+    pose = tilted_pose_mm((1, 0, -3), 8)
+    bp = back_project(scene.probe, scene.box, pose)
+    result = contact.solve_contact(mechanics, scene.probe, pose, bp, None)
+    active = np.flatnonzero(result.active)
+    indenter = contact.ProbeIndenter(scene.probe, pose)
+    overlap, normal = indenter.project(mechanics.condensed_points_m[active])
+    required = overlap * (normal @ indenter.beam)
+    n = mechanics.stiffness.shape[0]
+    free = np.setdiff1d(np.arange(n), mechanics.fixed_dofs)
+    dofs = mechanics.point_dofs[mechanics.condensed_points[active]]  # (A, 3)
+    position = np.full(n, -1)
+    position[free] = np.arange(len(free))
+    rows = np.repeat(np.arange(len(active)), 3)
+    constraint = sp.csr_matrix((normal.ravel(), (rows, position[dofs.ravel()])), shape=(len(active), len(free)))
+    k_ff = mechanics.stiffness[free][:, free]
+    system = sp.bmat([[k_ff, constraint.T], [constraint, None]], format="csc")
+    solution = spla.spsolve(system, np.concatenate([np.zeros(len(free)), required]))
+    u = np.zeros(n)
+    u[free] = solution[:len(free)]
+    full = u[mechanics.point_dofs]
+    condensed = contact.displacement_field(mechanics, result)
+    assert np.abs(full - condensed).max() < 1e-10 * np.abs(condensed).max()
+    normal_force = np.einsum("ij,ij->i", result.nodal_forces_n[active], normal)
+    assert np.abs(-solution[len(free):] - normal_force).max() < 1e-8 * np.abs(normal_force).max()
+
+
+def test_precompute_is_cached_and_frames_are_deterministic(coarse_phantom, scene_path):
+    scene, mechanics = coarse_phantom
+    fem._MEMORY.clear()
+    code = ("import time; from deformus_ros.scene import load_scene; from deformus_ros import fem; "
+            f"s = load_scene({str(scene_path)!r}, ['mesh.level=coarse']); t = time.perf_counter(); "
+            "m = fem.precompute(s); print(m.loaded_from_cache, time.perf_counter() - t)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out[0] == "True" and float(out[1]) < 10
+    reloaded = fem.precompute(scene)
+    assert reloaded.loaded_from_cache and np.array_equal(reloaded.compliance, mechanics.compliance)
+    pose = tilted_pose_mm((2, 1, -4), 10)
+    bp = back_project(scene.probe, scene.box, pose)
+    points = np.random.default_rng(0).uniform([-0.015, -0.0025, -0.02], [0.015, 0.0025, 0], (5000, 3))
+    runs = []
+    for m in (mechanics, reloaded, reloaded):
+        result = contact.solve_contact(m, scene.probe, pose, bp, scene.friction)
+        runs.append((result.nodal_forces_n, contact.displacement_at(m, result, points)))
+    for forces, u in runs[1:]:
+        assert np.array_equal(forces, runs[0][0]) and np.array_equal(u, runs[0][1], equal_nan=True)
