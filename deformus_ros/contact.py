@@ -414,17 +414,31 @@ def displacement_at(mechanics: Mechanics, result: ContactResult, points_m: np.nd
     return out
 
 
+def _displacements_in_box(mechanics: Mechanics, result: ContactResult, pose: Pose, lower_probe_m,
+                          upper_probe_m) -> np.ndarray:
+    """Displacements (probe frame) of the finite-element points whose reference position, in the probe
+    frame at `pose`, lies in the box [lower, upper]."""
+    if not result.in_contact:
+        return np.zeros((0, 3))
+    q = pose.to_probe(mechanics.points_m)
+    inside = np.all((q >= np.asarray(lower_probe_m)) & (q <= np.asarray(upper_probe_m)), axis=1)
+    return displacement_field(mechanics, result)[inside] @ pose.rotation
+
+
 def max_displacement_in_box(mechanics: Mechanics, result: ContactResult, pose: Pose,
                             lower_probe_m, upper_probe_m) -> float:
     """Largest |u| of finite-element points whose reference position, in the probe frame at `pose`, lies in
-    the box [lower, upper] (field-of-view expansion)."""
-    if not result.in_contact:
-        return 0.0
-    q = pose.to_probe(mechanics.points_m)
-    inside = np.all((q >= np.asarray(lower_probe_m)) & (q <= np.asarray(upper_probe_m)), axis=1)
-    if not inside.any():
-        return 0.0
-    return float(np.linalg.norm(displacement_field(mechanics, result)[inside], axis=1).max())
+    the box [lower, upper]."""
+    u = _displacements_in_box(mechanics, result, pose, lower_probe_m, upper_probe_m)
+    return float(np.linalg.norm(u, axis=1).max()) if len(u) else 0.0
+
+
+def max_displacement_per_probe_axis(mechanics: Mechanics, result: ContactResult, pose: Pose,
+                                    lower_probe_m, upper_probe_m) -> np.ndarray:
+    """Largest |u . axis| for each probe axis (lateral, elevation, beam) over the same points: how far the
+    field of view must grow along each axis to catch every scatterer that moves into it."""
+    u = _displacements_in_box(mechanics, result, pose, lower_probe_m, upper_probe_m)
+    return np.abs(u).max(axis=0) if len(u) else np.zeros(3)
 
 
 def element_det_f(mechanics: Mechanics, result: ContactResult) -> np.ndarray:

@@ -1,8 +1,9 @@
 """Stage C, second half: move the reference scatterers with the displacement field, keep what is imaged.
 
 A scatterer seen at the current pose P sits at X + u(X), where X is its reference (undeformed) position.
-Any such X lies within max|u| of the field of view at P, so fetching the reference map in the field of view
-grown by the largest displacement (plus a margin), displacing, and cropping back to the real field of view
+Any such X lies within max|u_a| of the field of view at P along each probe axis a, so fetching the reference
+map in the field of view grown by the largest displacement along each axis (plus a margin), displacing, and
+cropping back to the real field of view
 at P gives exactly the scatterers that belong in the image. Fetching only the real field of view (the
 ablation) loses those that moved in from outside it, which leaves voids near the probe (paper, Table 2).
 """
@@ -26,20 +27,23 @@ class DeformedScatterers:
     fetched: int  # reference scatterers fetched (the expanded field of view)
     dropped_outside_tissue: int  # no displacement there: void lumen or outside the mesh
     dropped_inside_probe: int
-    expansion_m: float  # how far the field of view was grown on every side
+    expansion_m: np.ndarray  # how far the field of view was grown on both sides along each probe axis
 
 
 def deformed_field_of_view(scene: Scene, pose: Pose, displacement_at: Callable[[np.ndarray], np.ndarray],
-                           max_displacement_m: float, *, expand: bool = True,
+                           max_displacement_m, *, expand: bool = True,
                            inside_probe: Callable[[np.ndarray], np.ndarray] | None = None,
                            seed: int | None = None) -> DeformedScatterers:
     """The deformed scatterers in the field of view at `pose`.
 
+    `max_displacement_m` bounds |u| near the view: one number, or one per probe axis (lateral, elevation,
+    beam), which keeps the expanded volume small where the field is (elevation under a linear probe).
     `displacement_at(points)` gives u at reference positions (NaN where there is no tissue to move them);
     `inside_probe(points)` flags deformed positions inside the rigid probe, which are dropped.
     """
     lower, upper = field_of_view_box(scene)
-    expansion = max_displacement_m + EXPANSION_MARGIN_M if expand else 0.0
+    expansion = (np.broadcast_to(np.asarray(max_displacement_m, dtype=float), (3,)) + EXPANSION_MARGIN_M
+                 if expand else np.zeros(3))
     reference = fetch_box(scene, pose, lower - expansion, upper + expansion, seed)
     moved = reference.positions_m + displacement_at(reference.positions_m)
     has_tissue = np.all(np.isfinite(moved), axis=1)

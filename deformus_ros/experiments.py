@@ -56,7 +56,7 @@ def uniformity(simulator: Simulator, poses: list[Pose]) -> UniformityRow:
 
         def deformed(expand: bool):
             return deformed_field_of_view(
-                scene, pose, deformation.displacement_at, deformation.max_displacement_m, expand=expand,
+                scene, pose, deformation.displacement_at, deformation.max_displacement_per_axis_m, expand=expand,
                 inside_probe=lambda p: probe_signed_distance(scene.probe, pose, p) < 0).scatterers.positions_m
 
         for name, positions in (("undeformed", fetch_field_of_view(scene, pose).positions_m),

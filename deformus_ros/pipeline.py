@@ -81,7 +81,8 @@ class Deformation:
     contact: object | None  # contact.ContactResult, None when nothing deformed
     contact_stages: tuple[str, ...]  # sub-steps the contact solve ran this frame (empty when reused)
     displacement_at: Callable[[np.ndarray], np.ndarray] | None  # reference points -> displacement
-    max_displacement_m: float
+    max_displacement_m: float  # largest |u| near the view
+    max_displacement_per_axis_m: np.ndarray  # largest |u| along each probe axis near the view
 
 
 class Simulator:
@@ -125,19 +126,20 @@ class Simulator:
             projection = back_project(self.scene.probe, self.scene.box, pose)
         effects = resolve_effects(self.scene, projection.in_contact)
         if not effects.deformation:
-            return Deformation(projection, effects, None, (), None, 0.0)
+            return Deformation(projection, effects, None, (), None, 0.0, np.zeros(3))
         if self._mechanics is None:
             with timer("fem_precompute"):
                 self.mechanics()
-        from .contact import ContactError, displacement_at, max_displacement_in_box
+        from .contact import ContactError, displacement_at, max_displacement_in_box, max_displacement_per_probe_axis
         mechanics = self._mechanics
         lower, upper = field_of_view_box(self.scene)
         # Tissue that ends up in the view starts at most about as far away as the probe moved it.
         reach = projection.indentation_m + 2e-3
         try:
             contact, fresh = self._contact(pose, projection, effects, timer)
-            max_displacement = float(max_displacement_in_box(mechanics, contact, pose, lower - reach,
-                                                             upper + reach))
+            near = (mechanics, contact, pose, lower - reach, upper + reach)
+            max_displacement = max_displacement_in_box(*near)
+            max_per_axis = max_displacement_per_probe_axis(*near)
         except ContactError as e:
             # The pose is well-formed but beyond what the small-strain model represents: reject the frame.
             raise PoseError(f"pose: {e}") from e
@@ -146,7 +148,7 @@ class Simulator:
             return displacement_at(mechanics, contact, points_m)
 
         return Deformation(projection, effects, contact, tuple(contact.stages) if fresh else (), displacement,
-                           max_displacement)
+                           max_displacement, max_per_axis)
 
     def simulate(self, pose: Pose) -> Frame:
         from .backprojection import probe_signed_distance
@@ -157,7 +159,7 @@ class Simulator:
         if effects.deformation:
             with timer("scatterers_deformed"):
                 scatterers = deformed_field_of_view(
-                    scene, pose, deformation.displacement_at, deformation.max_displacement_m,
+                    scene, pose, deformation.displacement_at, deformation.max_displacement_per_axis_m,
                     expand=effects.fov_expansion,
                     inside_probe=lambda points: probe_signed_distance(probe, pose, points) < 0).scatterers
         else:

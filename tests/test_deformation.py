@@ -29,7 +29,7 @@ def test_translation_moves_every_scatterer_by_exactly_the_field(homogeneous):
     undone = result.scatterers.positions_m - downward(result.scatterers.positions_m)
     distance, _ = cKDTree(reference).query(undone)
     assert len(undone) > 10000 and distance.max() < 1e-15  # exact up to the rounding of x + u - u
-    assert result.expansion_m == pytest.approx(PUSH_M + 0.5e-3)
+    assert result.expansion_m == pytest.approx([PUSH_M + 0.5e-3] * 3)
 
 
 def _top_slab_count(scene, pose, scatterers, thickness_m):
