@@ -539,22 +539,12 @@ def _preview_image(xd: Transducer, pos, rc, probe, acquisition, angles, elevatio
     u, v, weight, depth = u[inside], v[inside], weight[inside], depth[inside]
     # each scatterer is split between the two PSF depths around it and the four pixels around it
     kz = np.interp(depth, depths, np.arange(n_k))
-    k_lo = np.minimum(np.floor(kz).astype(int), n_k - 1)
-    k_frac = kz - k_lo
-    iu, iv = np.floor(u).astype(int), np.floor(v).astype(int)
-    fu, fv = u - iu, v - iv
+    grids = np.zeros((n_k,) + shape, np.complex128)
+    kern.bin_on_psf_grids(u, v, kz, weight.astype(np.complex128), grids)
     total = np.zeros(fft_shape, np.complex64)
-    cells = shape[0] * shape[1]
-    idx = np.concatenate([iu * shape[1] + iv, iu * shape[1] + iv + 1, (iu + 1) * shape[1] + iv,
-                          (iu + 1) * shape[1] + iv + 1])
-    corners = np.concatenate([(1 - fu) * (1 - fv), (1 - fu) * fv, fu * (1 - fv), fu * fv])
     for k in range(n_k):
-        wk = weight * (np.where(k_lo == k, 1 - k_frac, 0.0) + np.where(k_lo + 1 == k, k_frac, 0.0))
-        if not np.any(wk):
-            continue
-        wts = np.tile(wk, 4) * corners
-        grid_k = (np.bincount(idx, wts.real, cells) + 1j * np.bincount(idx, wts.imag, cells)).reshape(shape)
-        total += scipy.fft.fft2(grid_k.astype(np.complex64), fft_shape, workers=_threads()) * kernel_spectra[k]
+        if np.any(grids[k]):
+            total += scipy.fft.fft2(grids[k].astype(np.complex64), fft_shape, workers=_threads()) * kernel_spectra[k]
     full = scipy.fft.ifft2(total, workers=_threads())
     return full[2 * hz: 2 * hz + len(z), 2 * hx: 2 * hx + len(x)]
 
@@ -650,6 +640,13 @@ def _within_reach(xd: Transducer, pos, rc, angles, grid: Grid):
     if len(pos) == 0:
         return pos, rc
     depth = np.hypot(pos[:, 2], pos[:, 1])
+    # A scatterer inside the crop, no further off-plane than the deepest row's receive aperture reaches,
+    # echoes no later than that row's pixels, which the window holds: the pipeline's cropped scatterers
+    # skip the per-angle test.
+    half_pixel = (grid.x[1] - grid.x[0]) / 2 if len(grid.x) > 1 else 0.0
+    if (pos[:, 2].max() <= grid.z[-1] + half_pixel and np.abs(pos[:, 1]).max() <= grid.half_aperture[-1]
+            and pos[:, 0].min() >= grid.x[0] - half_pixel and pos[:, 0].max() <= grid.x[-1] + half_pixel):
+        return pos, rc
     earliest = np.min([plane_wave_arrival(xd, a, pos[:, 0], depth) for a in angles], axis=0) + depth / xd.c
     keep = earliest - _pulse_support(xd) <= grid.t_first + grid.n_samples / xd.fs
     return np.ascontiguousarray(pos[keep]), rc[keep]
