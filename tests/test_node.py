@@ -231,32 +231,49 @@ def test_recording_holds_what_was_published_and_closes_valid(ros, tmp_path):
     assert rec.metadata["image_geometry"]["image.pixel_spacing_m"] == "[0.001, 0.001]"
 
 
-def test_random_poses_never_crash_or_give_nan_pixels(ros):
+class RecordingSimulator:
+    """The real pipeline (preview preset), keeping every envelope it produced."""
+
+    def __init__(self, scene, preset):
+        from deformus_ros.pipeline import Simulator
+        self.simulator = Simulator(scene, preset)
+        self.envelopes = []
+
+    def prepare(self):
+        return self.simulator.prepare()
+
+    def simulate(self, pose):
+        frame = self.simulator.simulate(pose)
+        self.envelopes.append(frame.envelope)
+        return frame
+
+
+def test_random_poses_never_crash_or_give_nan_pixels(ros, scene):
     """Property: whatever arrives, the node keeps going; every accepted pose gives a finite image."""
-    sim = FakeSimulator()
-    ros.start(sim, mode="replay", max_distance_m=0.2)
-    finite = st.floats(-0.3, 0.3, allow_nan=False)
-    anything = st.one_of(finite, st.floats(allow_nan=True, allow_infinity=True))
+    sim = RecordingSimulator(scene, "preview")
+    ros.start(sim, mode="replay")
+    near = st.floats(-0.035, 0.012, allow_nan=False)  # mostly poses that touch or indent the phantom
+    anything = st.one_of(near, st.floats(allow_nan=True, allow_infinity=True))
     quat = st.one_of(st.tuples(*[st.floats(-1, 1)] * 4),
                      st.tuples(*[anything] * 4),
-                     st.tuples(*[st.floats(-1, 1)] * 4).filter(lambda q: 0.1 < math.sqrt(sum(v * v for v in q)))
+                     st.tuples(st.floats(-0.3, 0.3), st.floats(0.7, 1), st.floats(-0.3, 0.3), st.floats(-0.3, 0.3))
                      .map(lambda q: tuple(v / math.sqrt(sum(w * w for w in q)) for v in q)))
     stamp = [0]
 
-    @settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck))
-    @given(position=st.tuples(anything, anything, anything), q=quat)
+    @settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(position=st.tuples(near, near, anything), q=quat)
     def check(position, q):
         stamp[0] += 1
         before = dict(ros.status())
         ros.send(stamp[0], position=position, q=q)
-        wait_for(lambda: int(ros.status()["poses_received"]) == int(before["poses_received"]) + 1)
+        wait_for(lambda: int(ros.status()["poses_received"]) == int(before["poses_received"]) + 1, timeout=30)
         wait_for(lambda: int(ros.status()["frames_published"]) + int(ros.status()["poses_rejected"])
-                 == int(before["frames_published"]) + int(before["poses_rejected"]) + 1)
+                 == int(before["frames_published"]) + int(before["poses_rejected"]) + 1, timeout=30)
         assert ros.status()["frames_failed"] == "0"
 
     check()
     assert all(np.all(np.isfinite(e)) for e in sim.envelopes)
-    assert len(sim.envelopes) == int(ros.status()["frames_published"]) > 0
+    assert len(sim.envelopes) == int(ros.status()["frames_published"]) > 5
 
 
 # --------------------------------------------------------------------------------------------- cross-process
