@@ -19,14 +19,20 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 
-import numba
-import numpy as np
-import scipy.linalg
-import scipy.sparse as sp
+# Frames must be bit-identical run to run. MKL (PARDISO) otherwise picks its thread count and code path
+# at run time, by load and CPU, and reorders its sums; fix both before pypardiso loads MKL.
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+os.environ.setdefault("MKL_DYNAMIC", "FALSE")
+os.environ.setdefault("MKL_CBWR", "COMPATIBLE")
 
-from .mesh import TetMesh, build_mesh, mesh_key
-from .paths import cache_dir
-from .scene import Scene
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.linalg  # noqa: E402
+import scipy.sparse as sp  # noqa: E402
+
+from .mesh import TetMesh, build_mesh, mesh_key  # noqa: E402
+from .paths import cache_dir  # noqa: E402
+from .scene import Scene  # noqa: E402
 
 FEM_FORMAT_VERSION = 2
 SUPPORTS = ("fixed", "roller")

@@ -16,9 +16,10 @@ def simulator(scene):
 
 
 def _sharing(simulator, scene_path, overrides, preset="preview"):
-    """A simulator of a variant of the scene with the same geometry: reuse the FEM precompute."""
+    """A simulator of a variant of the scene with the same geometry (fem.precompute's memory cache hands
+    it the same precompute)."""
     other = Simulator(load_scene(scene_path, overrides), preset)
-    other._mechanics = simulator.mechanics()
+    assert other.mechanics() is simulator.mechanics()
     return other
 
 

@@ -45,7 +45,7 @@ def test_rigid_scene_never_meshes_even_when_indented(scene_path, monkeypatch):
 
 def test_frictionless_scene_skips_friction_work(scene_path, monkeypatch, simulator):
     frictionless = Simulator(load_scene(scene_path, ["friction.tau0_kPa=0", "friction.alpha=0"]), PRESET)
-    frictionless._mechanics = simulator.mechanics()  # same geometry: share the precompute
+    assert frictionless.mechanics() is simulator.mechanics()  # same geometry: one precompute in memory
     seen = {}
     real = contact_module.solve_contact
 

@@ -111,6 +111,66 @@ def pymust(quick: bool):
     return pymust_rows(quick)
 
 
+def paper_table_2(quick: bool):
+    """Uniformity of the imaged scatterers: deformed with and without expansion against undeformed."""
+    from ..experiments import poses_along_vessel, uniformity
+    from ..pipeline import Simulator
+    rows = []
+    for indentation in (1.0, 3.0):
+        for d in ((5, 20) if quick else (5, 15, 20, 25, 40)):
+            scene = _scene(f"scatterers.density_per_mm3={d}", "acquisition.elevation_slab_mm=1")
+            r = uniformity(Simulator(scene, "preview"), poses_along_vessel(indentation, (-6, 6) if quick else
+                                                                             (-14, -10, -6, -2, 2, 6, 10, 14)))
+            rows.append({"indentation mm": indentation, "density /mm^3": d, "undeformed (SCUS) x1e-4": r.undeformed * 1e4,
+                         "deformed x1e-4": r.deformed * 1e4, "without expansion x1e-4": r.deformed_without_expansion * 1e4,
+                         "deformed / undeformed": r.deformed / r.undeformed,
+                         "without / undeformed": r.deformed_without_expansion / r.undeformed,
+                         "void depth mm": r.void_depth_m * 1e3})
+    return rows, ["L2-star discrepancy (scipy.stats.qmc, unsquared) of the scatterers beside the vessel "
+                  "(x 5..15 mm either side, whole depth, 1 mm slab) scaled to the unit cube; RMS over windows "
+                  "and poses along the vessel. Paper (x1e-4, 5..40 /mm^3): SCUS 7.60 5.18 4.43 4.68 2.72, "
+                  "w/o expand 253.9 257.1 256.4 193.5 254.2, ours 9.48 9.79 7.93 5.83 6.18."]
+
+
+def paper_fig_2(quick: bool):
+    from ..experiments import indentation_series
+    from ..pipeline import Simulator
+    series = indentation_series(Simulator(_scene(), "preview"), (1, 3) if quick else (0.5, 1, 2, 3, 4, 5))
+    rows = [{"model": name, "indentation mm": s.indentation_m * 1e3, "vessel centre depth mm": s.centre_depth_m * 1e3,
+             "width / height": s.flattening} for name, sections_ in series.items() for s in sections_]
+    return rows, ["Untilted probe over the vessel; the vessel wall's mid-line ring, displaced by the FEM field "
+                  "(deformed) or not (rigid), located in the image of the pose (or of the reference pose)."]
+
+
+def paper_fig_3(quick: bool):
+    from ..experiments import elevational_correlation, half_correlation_offset_mm
+    from ..pipeline import Simulator
+    preset = "preview" if quick else "fast"
+    scene = _scene()
+    simulator, reseeded = Simulator(scene, preset), Simulator(_scene(f"seed={scene.seed + 1}"), preset)
+    result = elevational_correlation(simulator, tilted_pose_mm([0, 0, -3]), reseeded=reseeded)
+    rows = [{"elevational offset mm": o, "correlation": c} for o, c in zip(result["offset mm"], result["correlation"])]
+    rows.append({"elevational offset mm": "re-seeded", "correlation": result["re-seeded control"]})
+    half = half_correlation_offset_mm(result["offset mm"], result["correlation"])
+    return rows, [f"Preset {preset}, 3 mm indentation; speckle beside the vessel with the depth profile divided "
+                  f"out. Correlation falls to 0.5 at {half:.2f} mm (paper: speckle consistent within ~0.2 mm)."]
+
+
+def paper_fig_4(quick: bool):
+    from ..experiments import friction_shift
+    from ..pipeline import Simulator
+    simulator = Simulator(_scene(), "preview")
+    frictionless = Simulator(_scene("effects.friction=off"), "preview")
+    rows = []
+    for tilt in ((20,) if quick else (10, 20, 30)):
+        shift = friction_shift(simulator, frictionless, tilt_deg=tilt)
+        rows.append({"tilt deg": tilt, "vessel shift with friction mm": shift["with friction"] * 1e3,
+                     "frictionless mm": shift["frictionless"] * 1e3,
+                     "probe tangential motion mm": shift["probe tangential motion x"] * 1e3})
+    return rows, ["Oblique indentation of 3 mm along the probe's normal, tilted about its elevation axis; the "
+                  "vessel ring's mean lateral (phantom x) displacement."]
+
+
 def latency(quick: bool):
     from .latency import run
     result = run(quick)
@@ -123,7 +183,10 @@ def latency(quick: bool):
 
 SECTIONS = [("Scatterer density (paper Table 1)", density), ("Imaging presets", presets),
             ("pymust side by side", pymust),
-            ("Plane waves", plane_waves), ("FEM mesh level", mesh_levels), ("Effects", effects), ("Node latency", latency)]
+            ("Plane waves", plane_waves), ("FEM mesh level", mesh_levels), ("Effects", effects),
+            ("Paper Table 2: uniformity", paper_table_2), ("Paper Fig. 2: vessel under indentation", paper_fig_2),
+            ("Paper Fig. 3: elevational coherence", paper_fig_3), ("Paper Fig. 4: friction", paper_fig_4),
+            ("Node latency", latency)]
 
 
 def plot_tradeoffs(results: dict, path) -> None:
