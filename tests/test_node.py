@@ -251,17 +251,18 @@ class RecordingSimulator:
 def test_random_poses_never_crash_or_give_nan_pixels(ros, scene):
     """Property: whatever arrives, the node keeps going; every accepted pose gives a finite image."""
     sim = RecordingSimulator(scene, "preview")
+    sim.prepare()  # JIT compile and FEM precompute (cold in CI) before the node's start-up timeout runs
     ros.start(sim, mode="replay")
     near = st.floats(-0.035, 0.012, allow_nan=False)  # mostly poses that touch or indent the phantom
     anything = st.one_of(near, st.floats(allow_nan=True, allow_infinity=True))
-    quat = st.one_of(st.tuples(*[st.floats(-1, 1)] * 4),
-                     st.tuples(*[anything] * 4),
-                     st.tuples(st.floats(-0.3, 0.3), st.floats(0.7, 1), st.floats(-0.3, 0.3), st.floats(-0.3, 0.3))
-                     .map(lambda q: tuple(v / math.sqrt(sum(w * w for w in q)) for v in q)))
+    near_down = (st.tuples(st.floats(-0.3, 0.3), st.floats(0.7, 1), st.floats(-0.3, 0.3), st.floats(-0.3, 0.3))
+                 .map(lambda q: tuple(v / math.sqrt(sum(w * w for w in q)) for v in q)))
+    # Half the orientations are valid and point into the tissue, so that many poses reach the pipeline.
+    quat = st.one_of(near_down, near_down, st.tuples(*[st.floats(-1, 1)] * 4), st.tuples(*[anything] * 4))
     stamp = [0]
 
     @settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
-    @given(position=st.tuples(near, near, anything), q=quat)
+    @given(position=st.tuples(near, near, st.one_of(near, near, anything)), q=quat)
     def check(position, q):
         stamp[0] += 1
         before = dict(ros.status())
