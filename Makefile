@@ -22,7 +22,7 @@ test: $(STAMP)
 	ROS_AUTOMATIC_DISCOVERY_RANGE=OFF OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q tests
 
 bench: $(STAMP)
-	$(VENV)/bin/deformus bench --out bench/results
+	OPENBLAS_NUM_THREADS=1 $(VENV)/bin/deformus bench --out bench/results
 
 clean:
 	rm -rf $(VENV) out build install log

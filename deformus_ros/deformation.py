@@ -26,20 +26,19 @@ class DeformedScatterers:
     scatterers: ScattererSet  # deformed positions (phantom frame), in the real field of view at the pose
     fetched: int  # reference scatterers fetched (the expanded field of view)
     dropped_outside_tissue: int  # no displacement there: void lumen or outside the mesh
-    dropped_inside_probe: int
     expansion_m: np.ndarray  # how far the field of view was grown on both sides along each probe axis
 
 
 def deformed_field_of_view(scene: Scene, pose: Pose, displacement_at: Callable[[np.ndarray], np.ndarray],
                            max_displacement_m, *, expand: bool = True,
-                           inside_probe: Callable[[np.ndarray], np.ndarray] | None = None,
                            seed: int | None = None) -> DeformedScatterers:
     """The deformed scatterers in the field of view at `pose`.
 
     `max_displacement_m` bounds |u| near the view: one number, or one per probe axis (lateral, elevation,
     beam), which keeps the expanded volume small where the field is (elevation under a linear probe).
-    `displacement_at(points)` gives u at reference positions (NaN where there is no tissue to move them);
-    `inside_probe(points)` flags deformed positions inside the rigid probe, which are dropped.
+    `displacement_at(points)` gives u at reference positions (NaN where there is no tissue to move them).
+    Scatterers pushed inside the probe need no test of their own: the rigid body lies behind its face
+    (probe z <= 0), and the view starts at the face, so the crop drops them.
     """
     lower, upper = field_of_view_box(scene)
     expansion = (np.broadcast_to(np.asarray(max_displacement_m, dtype=float), (3,)) + EXPANSION_MARGIN_M
@@ -49,11 +48,6 @@ def deformed_field_of_view(scene: Scene, pose: Pose, displacement_at: Callable[[
     has_tissue = np.all(np.isfinite(moved), axis=1)
     moved_safe = np.where(has_tissue[:, None], moved, 0.0)
     probe_frame = pose.to_probe(moved_safe)
-    in_view = has_tissue & np.all((probe_frame >= lower) & (probe_frame <= upper), axis=1)
-    in_probe = np.zeros(len(moved), dtype=bool)
-    if inside_probe is not None and in_view.any():
-        in_probe[in_view] = inside_probe(moved_safe[in_view])
-    keep = in_view & ~in_probe
+    keep = has_tissue & np.all((probe_frame >= lower) & (probe_frame <= upper), axis=1)
     deformed = ScattererSet(moved_safe[keep], reference.amplitudes[keep], reference.labels[keep])
-    return DeformedScatterers(deformed, len(reference), int(np.count_nonzero(~has_tissue)),
-                              int(np.count_nonzero(in_probe)), expansion)
+    return DeformedScatterers(deformed, len(reference), int(np.count_nonzero(~has_tissue)), expansion)

@@ -45,7 +45,6 @@ def uniformity(simulator: Simulator, poses: list[Pose]) -> UniformityRow:
     """Table 2 at one density: discrepancy of the scatterers in the homogeneous parts of the view, as the
     root mean square over windows and poses. One window's squared discrepancy scatters about as widely as
     its mean, so a comparison needs many independent stretches of the map (poses along the vessel)."""
-    from .backprojection import probe_signed_distance
     scene = simulator.scene
     squares: dict[str, list[float]] = {"undeformed": [], "deformed": [], "ablated": []}
     void_depths = []
@@ -56,8 +55,8 @@ def uniformity(simulator: Simulator, poses: list[Pose]) -> UniformityRow:
 
         def deformed(expand: bool):
             return deformed_field_of_view(
-                scene, pose, deformation.displacement_at, deformation.max_displacement_per_axis_m, expand=expand,
-                inside_probe=lambda p: probe_signed_distance(scene.probe, pose, p) < 0).scatterers.positions_m
+                scene, pose, deformation.displacement_at, deformation.max_displacement_per_axis_m,
+                expand=expand).scatterers.positions_m
 
         for name, positions in (("undeformed", fetch_field_of_view(scene, pose).positions_m),
                                 ("deformed", deformed(True)), ("ablated", deformed(False))):

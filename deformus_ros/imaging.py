@@ -513,6 +513,19 @@ def _psf_bank(probe: Probe, acquisition: Acquisition, angles: tuple, elevation: 
     return grid.z[rows], (hz, hx), shape, spectra
 
 
+@functools.lru_cache(maxsize=8)
+def _in_plane_elevation(xd: Transducer, max_depth_m: float):
+    """Elevation factor and group path at y = 0 on a uniform 5 um depth grid (once per run): in the imaging
+    plane they depend on depth alone, and are smooth enough there for linear interpolation. Returns the
+    grid's start and step and a (D, 2) complex table of (factor, group path)."""
+    step = 5e-6
+    depth = np.arange(xd.small_distance, max_depth_m + 1e-3, step)
+    factor, path = np.empty((len(depth), 1), np.complex128), np.empty((len(depth), 1))
+    kern.elevation_factors(2 * np.pi * xd.fc / xd.c, np.zeros(len(depth)), depth[:, None], xd.inv_focus,
+                           xd.height, factor, path)
+    return float(depth[0]), step, np.column_stack([factor[:, 0], path[:, 0]])
+
+
 def _preview_image(xd: Transducer, pos, rc, probe, acquisition, angles, elevation, attenuation,
                    receive_apodization):
     depths, (hz, hx), shape, kernel_spectra = _psf_bank(probe, acquisition, tuple(angles), elevation,
@@ -526,13 +539,18 @@ def _preview_image(xd: Transducer, pos, rc, probe, acquisition, angles, elevatio
     depth = np.maximum(np.hypot(pos[:, 2], pos[:, 1]), xd.small_distance)
     weight = rc * np.exp(-2j * kc * depth)
     if elevation:
-        in_plane = np.maximum(pos[:, 2:3], xd.small_distance)
-        f_on, f_off = np.empty((len(pos), 1), np.complex128), np.empty((len(pos), 1), np.complex128)
-        d_on, d_off = np.empty((len(pos), 1)), np.empty((len(pos), 1))
-        kern.elevation_factors(kc, np.zeros(len(pos)), in_plane, xd.inv_focus, xd.height, f_on, d_on)
+        in_plane = np.maximum(pos[:, 2], xd.small_distance)
+        f_off, d_off = np.empty((len(pos), 1), np.complex128), np.empty((len(pos), 1))
         kern.elevation_factors(kc, pos[:, 1].copy(), depth[:, None], xd.inv_focus, xd.height, f_off, d_off)
-        weight = weight * np.conj(f_off[:, 0] / f_on[:, 0] * in_plane[:, 0] / depth) ** 2
-        depth = depth + d_off[:, 0] - d_on[:, 0]
+        table_start, table_step, table = _in_plane_elevation(xd, float(acquisition.crop_z_m[1]))
+        # The table is uniform: index arithmetic instead of np.interp's binary search (10x faster here).
+        where = np.clip((in_plane - table_start) / table_step, 0, len(table) - 1.000001)
+        below = where.astype(np.int64)
+        frac = (where - below)[:, None]
+        f_on, d_on = (table[below] * (1 - frac) + table[below + 1] * frac).T
+        d_on = d_on.real
+        weight = weight * np.conj(f_off[:, 0] / f_on * in_plane / depth) ** 2
+        depth = depth + d_off[:, 0] - d_on
     u = (depth - z[0]) / step + hz
     v = (pos[:, 0] - x[0]) / step + hx
     inside = (u >= 0) & (u < shape[0] - 1) & (v >= 0) & (v < shape[1] - 1) & (pos[:, 2] >= 0)

@@ -138,8 +138,9 @@ class Simulator:
         try:
             contact, fresh = self._contact(pose, projection, effects, timer)
             near = (mechanics, contact, pose, lower - reach, upper + reach)
-            max_displacement = max_displacement_in_box(*near)
-            max_per_axis = max_displacement_per_probe_axis(*near)
+            with timer("displacement_field"):  # the first of these recovers the whole field (one solve)
+                max_displacement = max_displacement_in_box(*near)
+                max_per_axis = max_displacement_per_probe_axis(*near)
         except ContactError as e:
             # The pose is well-formed but beyond what the small-strain model represents: reject the frame.
             raise PoseError(f"pose: {e}") from e
@@ -151,7 +152,6 @@ class Simulator:
                            max_displacement, max_per_axis)
 
     def simulate(self, pose: Pose) -> Frame:
-        from .backprojection import probe_signed_distance
         timer = _StageTimer()
         scene, probe = self.scene, self.scene.probe
         deformation = self.deform(pose, timer)
@@ -160,8 +160,7 @@ class Simulator:
             with timer("scatterers_deformed"):
                 scatterers = deformed_field_of_view(
                     scene, pose, deformation.displacement_at, deformation.max_displacement_per_axis_m,
-                    expand=effects.fov_expansion,
-                    inside_probe=lambda points: probe_signed_distance(probe, pose, points) < 0).scatterers
+                    expand=effects.fov_expansion).scatterers
         else:
             with timer("scatterers"):
                 scatterers = fetch_field_of_view(scene, pose)

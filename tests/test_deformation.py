@@ -50,17 +50,16 @@ def test_without_expansion_a_void_opens_where_tissue_moved_in(homogeneous):
     assert abs(len(expanded) - full_view) < 4 * np.sqrt(full_view)
 
 
-def test_scatterers_without_tissue_or_inside_the_probe_are_dropped(homogeneous):
+def test_scatterers_without_tissue_or_pushed_behind_the_face_are_dropped(homogeneous):
     pose = tilted_pose_mm([0, 0, -5])
 
-    def void_left_half(points):
-        u = downward(points)
+    def void_left_half_and_lift(points):
+        u = np.tile([0.0, 0.0, 1e-3], (len(points), 1))  # lifted 1 mm: the top layer goes behind the face
         u[points[:, 0] < 0] = np.nan
         return u
 
-    result = deformed_field_of_view(homogeneous, pose, void_left_half, PUSH_M,
-                                    inside_probe=lambda p: pose.to_probe(p)[:, 2] < 1e-3)
+    result = deformed_field_of_view(homogeneous, pose, void_left_half_and_lift, 1e-3)
     probe_frame = pose.to_probe(result.scatterers.positions_m)
     assert np.all(result.scatterers.positions_m[:, 0] >= 0)
-    assert np.all(probe_frame[:, 2] >= 1e-3)
-    assert result.dropped_outside_tissue > 0 and result.dropped_inside_probe > 0
+    assert np.all(probe_frame[:, 2] >= 0)
+    assert result.dropped_outside_tissue > 0

@@ -95,3 +95,22 @@ def test_indentation_deforms_and_reports_contact(simulator):
 def test_a_pose_far_from_the_phantom_is_rejected_with_its_value(simulator):
     with pytest.raises(PoseError, match=r"pose.position: got \[0.0, 0.0, 500.0\] mm"):
         simulator.simulate(tilted_pose_mm([0, 0, 500]))
+
+
+def test_another_process_gives_bit_identical_frames(scene_path, scene):
+    import hashlib
+    import subprocess
+    import sys
+    code = ("import hashlib; from deformus_ros.scene import load_scene; from deformus_ros.pipeline import Simulator;"
+            "from deformus_ros.pose import tilted_pose_mm;"
+            f"sim = Simulator(load_scene({str(scene_path)!r}), {PRESET!r});"
+            "h = hashlib.sha256();"
+            "[h.update(f.envelope.tobytes() + f.scatterers_probe_m.tobytes()) for f in"
+            " (sim.simulate(tilted_pose_mm([0, 0, -1])), sim.simulate(tilted_pose_mm([2, 0, -0.5], 10)))];"
+            "print(h.hexdigest())")
+    other = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    sim = Simulator(scene, PRESET)
+    here = hashlib.sha256()
+    for frame in (sim.simulate(tilted_pose_mm([0, 0, -1])), sim.simulate(tilted_pose_mm([2, 0, -0.5], 10))):
+        here.update(frame.envelope.tobytes() + frame.scatterers_probe_m.tobytes())
+    assert other == here.hexdigest()
