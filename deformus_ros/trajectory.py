@@ -141,7 +141,9 @@ def paper_indentation_sequence(scene: Scene, frames: int = 5, step_mm: float = 1
     """The paper's §3.2 motion: the probe tilted about its elevation axis, each frame advancing `step_mm`
     laterally and indenting `step_mm` further along its normal, with hand-like noise: each frame's motion
     scaled by 1 ± `position_jitter` and its orientation perturbed by up to ± `orientation_jitter_deg` about
-    each axis (uniform, fixed seed). Frame 0 is indented one step. Returned in the phantom frame (frame_id 'phantom')."""
+    each axis (uniform, fixed seed). Frame 0 just touches (the undeformed reference); frame k is indented
+    k steps, so five frames reach 4 mm, the deepest this 30 deg edge contact stays within the small-strain
+    model (at 5 mm the fillet's edge inverts elements). Returned in the phantom frame (frame_id 'phantom')."""
     from .backprojection import back_project
     rng = np.random.default_rng(seed)
     vessel = np.asarray(scene.inclusions[0].center_m) if scene.inclusions else np.array([0, 0, -0.012])
@@ -159,7 +161,7 @@ def paper_indentation_sequence(scene: Scene, frames: int = 5, step_mm: float = 1
         advanced = start + np.array([side, 0.0, 0.0]) * step_mm * 1e-3 * k * scale[0]
         touching = back_project(scene.probe, scene.box,
                                 jittered.moved_to(advanced + jittered.beam_direction * 0.01)).reference_pose
-        position = touching.position_m + touching.beam_direction * step_mm * 1e-3 * (k + 1) * scale[1]
+        position = touching.position_m + touching.beam_direction * step_mm * 1e-3 * k * scale[1]
         poses.append(StampedPose(int(round(k * frame_period_s * 1e9)), "phantom", tuple(position),
                                  tuple(quaternion_from_rotation(jittered.rotation)), f"demo frame {k}"))
     return poses

@@ -20,3 +20,15 @@ def scene_path() -> Path:
 def scene():
     from deformus_ros.scene import load_scene
     return load_scene(SCENE)
+
+
+@pytest.fixture(scope="module")
+def isolated_fem_cache(tmp_path_factory):
+    """A module's own mesh/FEM caches (disk and memory), so its meshes neither meet nor spoil others'."""
+    from deformus_ros import fem
+    patch = pytest.MonkeyPatch()
+    patch.setenv("DEFORMUS_CACHE", str(tmp_path_factory.mktemp("fem-cache")))
+    fem._MEMORY.clear()
+    yield
+    fem._MEMORY.clear()
+    patch.undo()

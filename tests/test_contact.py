@@ -13,14 +13,7 @@ from deformus_ros.scene import Friction, scene_from_dict
 ITERATION_LIMIT = 20  # stated limit for these cases (the solver's own cap is MAX_ACTIVE_SET_ITERATIONS)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def isolated_cache(tmp_path_factory):
-    patch = pytest.MonkeyPatch()
-    patch.setenv("DEFORMUS_CACHE", str(tmp_path_factory.mktemp("contact-cache")))
-    fem._MEMORY.clear()
-    yield
-    fem._MEMORY.clear()
-    patch.undo()
+pytestmark = pytest.mark.usefixtures("isolated_fem_cache")
 
 
 def phantom(scene_path, **changes):

@@ -17,14 +17,7 @@ from deformus_ros.pose import tilted_pose_mm
 from deformus_ros.scene import scene_from_dict
 
 
-@pytest.fixture(scope="module", autouse=True)
-def isolated_cache(tmp_path_factory):
-    patch = pytest.MonkeyPatch()
-    patch.setenv("DEFORMUS_CACHE", str(tmp_path_factory.mktemp("fem-cache")))
-    fem._MEMORY.clear()
-    yield
-    fem._MEMORY.clear()
-    patch.undo()
+pytestmark = pytest.mark.usefixtures("isolated_fem_cache")
 
 
 def raw_scene(scene_path):

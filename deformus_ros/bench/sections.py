@@ -32,6 +32,45 @@ def _image(scene, scatterers, pose, preset, **effects):
     return simulate_image(positions, scatterers.amplitudes, scene.probe, scene.acquisition, preset, **effects)
 
 
+def scatterer_map(quick: bool):
+    """Fetching the field of view from the hashed cells: count and time, untilted and tilted, with margins."""
+    from ..scatterers import fetch_field_of_view
+    scene = _scene()
+    rows = []
+    for name, pose in (("untilted", tilted_pose_mm([0, 0, 0])), ("tilted 30 deg", tilted_pose_mm([0, 0, 0], 30))):
+        for margin_mm in (0.0, 3.0):
+            seconds, found = median_seconds(lambda: fetch_field_of_view(scene, pose, margin_m=margin_mm * 1e-3),
+                                            3 if quick else 15)
+            rows.append({"pose": name, "margin mm": margin_mm, "scatterers": len(found), "ms": seconds * 1e3})
+    return rows, ["Default scene: 20 /mm^3, 30 x 20 mm image plane, 5 mm elevation slab; tissue labels and "
+                  "echogenicity included."]
+
+
+def end_to_end(quick: bool):
+    """Whole frames (back-projection, contact, deformed scatterers, image) per preset, on the paper's
+    configuration (1 mm slab, 12.9k scatterers) and on the default scene (5 mm slab)."""
+    from ..pipeline import Simulator
+    from ..trajectory import paper_indentation_sequence
+    rows = []
+    presets_ = ("preview", "fast") if quick else ("preview", "fast", "reference")
+    for config, overrides in (("paper (1 mm slab)", ["acquisition.elevation_slab_mm=1"]), ("default (5 mm slab)", [])):
+        scene = _scene(*overrides)
+        poses = [p.to_pose() for p in paper_indentation_sequence(scene, frames=2 if quick else 5)]
+        for preset in presets_:
+            if preset == "reference" and config.startswith("default"):
+                continue  # minutes per frame: the paper configuration row says enough
+            simulator = Simulator(scene, preset)
+            simulator.prepare()
+            simulator.simulate(poses[0].moved_to(poses[0].position_m + [1e-4, 0, 0]))  # warm, not reusable
+            frames = [simulator.simulate(p) for p in poses]
+            totals = [sum(v for k, v in f.stage_seconds.items() if "." not in k) for f in frames]
+            rows.append({"configuration": config, "preset": preset, "frames": len(frames),
+                         "s/frame (median)": float(np.median(totals)), "frames/s": 1 / float(np.median(totals)),
+                         "scatterers imaged": int(np.median([len(f.amplitudes) for f in frames]))})
+    return rows, ["The paper's sec. 3.2 sequence (30 deg tilt, 1..5 mm indentation, friction on): every stage "
+                  "included, compilation and FEM precompute excluded."]
+
+
 def density(quick: bool):
     """Paper Table 1: density -> scatterers, KL to Rayleigh, SNR, seconds per frame for each preset."""
     densities = (5, 20) if quick else (5, 15, 20, 25, 40)
@@ -181,7 +220,8 @@ def latency(quick: bool):
         f"{result['seconds']:g} s of a 30 Hz pose stream sweeping +-8 mm with 0-3 mm indentation."]
 
 
-SECTIONS = [("Scatterer density (paper Table 1)", density), ("Imaging presets", presets),
+SECTIONS = [("Scatterer map", scatterer_map), ("End-to-end frames", end_to_end),
+            ("Scatterer density (paper Table 1)", density), ("Imaging presets", presets),
             ("pymust side by side", pymust),
             ("Plane waves", plane_waves), ("FEM mesh level", mesh_levels), ("Effects", effects),
             ("Paper Table 2: uniformity", paper_table_2), ("Paper Fig. 2: vessel under indentation", paper_fig_2),
