@@ -67,7 +67,7 @@ def end_to_end(quick: bool):
             rows.append({"configuration": config, "preset": preset, "frames": len(frames),
                          "s/frame (median)": float(np.median(totals)), "frames/s": 1 / float(np.median(totals)),
                          "scatterers imaged": int(np.median([len(f.amplitudes) for f in frames]))})
-    return rows, ["The paper's sec. 3.2 sequence (30 deg tilt, 1..5 mm indentation, friction on): every stage "
+    return rows, ["The paper's sec. 3.2 sequence (30 deg tilt, 0..4 mm indentation, friction on): every stage "
                   "included, compilation and FEM precompute excluded."]
 
 
