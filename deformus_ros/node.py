@@ -160,6 +160,9 @@ class DeformusNode(Node):
         self._latest: _Job | None = None
         self._queue: deque[_Job] = deque()
         self._busy = False
+        self._handoff: tuple | None = None  # (job, deformation, start time) between the pipeline stages
+        self._imaging = False
+        self._imaging_worker: threading.Thread | None = None
         self._stop = False
         self._counts = Counter()  # received, accepted, dropped, rejected, published, failed
         self._reasons = Counter()
@@ -293,6 +296,13 @@ class DeformusNode(Node):
             return
         self._state = "running"
         self.get_logger().info("simulator ready")
+        # A simulator that splits a frame into mechanics (deform) and imaging (render) runs as a two-stage
+        # pipeline: the next pose's contact solve overlaps this pose's image, on the machine's second core.
+        pipelined = callable(getattr(simulator, "deform", None)) and callable(getattr(simulator, "render", None))
+        if pipelined:
+            self._imaging_worker = threading.Thread(target=self._run_imaging, args=(simulator,),
+                                                    name="deformus-imaging", daemon=True)
+            self._imaging_worker.start()
         while True:
             with self._lock:
                 while not self._stop and self._latest is None and not self._queue:
@@ -305,27 +315,62 @@ class DeformusNode(Node):
                     job = self._queue.popleft()
                 self._busy = True
             try:
-                self._simulate_and_publish(simulator, job)
+                if pipelined:
+                    started = time.perf_counter()
+                    deformation = self._guarded(lambda: simulator.deform(job.pose))
+                    if deformation is not None:
+                        with self._lock:  # one frame waits for imaging at most: realtime stays fresh
+                            while self._handoff is not None:
+                                self._lock.wait()
+                            self._handoff = (job, deformation, started)
+                            self._lock.notify_all()
+                else:
+                    started = time.perf_counter()
+                    frame = self._guarded(lambda: simulator.simulate(job.pose))
+                    if frame is not None:
+                        self._publish_frame(frame, job, started)
             finally:
                 with self._lock:
                     self._busy = False
 
-    def _simulate_and_publish(self, simulator, job: _Job) -> None:
-        started = time.perf_counter()
+    def _run_imaging(self, simulator) -> None:
+        """Second pipeline stage: image each deformation handed over, in order, then publish it."""
+        while True:
+            with self._lock:
+                while self._handoff is None and not self._stop:
+                    self._lock.wait()
+                if self._handoff is None:
+                    return
+                (job, deformation, started), self._handoff = self._handoff, None
+                self._imaging = True
+                self._lock.notify_all()
+            try:
+                frame = self._guarded(lambda: simulator.render(deformation))
+                if frame is not None:
+                    self._publish_frame(frame, job, started)
+            finally:
+                with self._lock:
+                    self._imaging = False
+
+    def _guarded(self, compute):
+        """Run one simulation step; a pose it cannot simulate is rejected, any other error counted as a
+        failed frame. Returns None then. An envelope with NaN/Inf pixels is never published."""
         try:
-            frame = simulator.simulate(job.pose)
-            envelope = getattr(frame, "envelope", None)
+            result = compute()
+            envelope = getattr(result, "envelope", None)
             if envelope is not None and not np.all(np.isfinite(envelope)):
                 raise FloatingPointError("the simulated envelope has NaN/Inf pixels")
+            return result
         except PoseError as e:
             self._reject("simulator", str(e))
-            return
         except Exception as e:
             with self._lock:
                 self._counts["failed"] += 1
                 self._last_problem = f"simulation failed: {type(e).__name__}: {e}"
             self.get_logger().error(f"{self._last_problem}\n{traceback.format_exc()}")
-            return
+        return None
+
+    def _publish_frame(self, frame, job: _Job, started: float) -> None:
         compute_s = time.perf_counter() - started
         if self._geometry is None:
             self._declare_geometry(frame)
@@ -431,7 +476,7 @@ class DeformusNode(Node):
             frame_values, problem = dict(self._last_frame), self._last_problem
             latencies = np.asarray(self._latencies)
             queued = len(self._queue) + (self._latest is not None)
-            busy = self._busy
+            busy = self._busy or self._imaging or self._handoff is not None
         received = counts.get("received", 0)
         values = {"state": self._state, "mode": self.mode, "preset": self.preset or self.scene.acquisition.preset,
                   "busy": str(busy).lower(), "queued": str(queued)}
@@ -477,10 +522,11 @@ class DeformusNode(Node):
         with self._lock:
             self._stop = True
             self._lock.notify_all()
-        if self._worker.is_alive() and threading.current_thread() is not self._worker:
-            self._worker.join(timeout_s)
-            if self._worker.is_alive():
-                self.get_logger().warning(f"the frame in flight did not finish within {timeout_s:g} s")
+        for worker in (self._worker, self._imaging_worker):  # mechanics first: it hands its last frame over
+            if worker is not None and worker.is_alive() and threading.current_thread() is not worker:
+                worker.join(timeout_s)
+                if worker.is_alive():
+                    self.get_logger().warning(f"the frame in flight did not finish within {timeout_s:g} s")
         if self.recorder is not None:
             self.recorder.close()
 

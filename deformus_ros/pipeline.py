@@ -76,6 +76,7 @@ class Frame:
 
 @dataclass(frozen=True)
 class Deformation:
+    pose: Pose
     projection: object  # backprojection.BackProjection
     effects: Effects
     contact: object | None  # contact.ContactResult, None when nothing deformed
@@ -83,6 +84,7 @@ class Deformation:
     displacement_at: Callable[[np.ndarray], np.ndarray] | None  # reference points -> displacement
     max_displacement_m: float  # largest |u| near the view
     max_displacement_per_axis_m: np.ndarray  # largest |u| along each probe axis near the view
+    stage_seconds: dict[str, float] = field(default_factory=dict)
 
 
 class Simulator:
@@ -117,16 +119,20 @@ class Simulator:
         return self._mechanics
 
     # -------------------------------------------------------------------------------------- per pose
-    def deform(self, pose: Pose, timer: "_StageTimer | None" = None) -> "Deformation":
-        """Stages B and C's mechanics for one pose: back-projection, and the contact solve if it touches."""
+    def simulate(self, pose: Pose) -> Frame:
+        return self.render(self.deform(pose))
+
+    def deform(self, pose: Pose) -> "Deformation":
+        """Stages B and C's mechanics for one pose: back-projection, and the contact solve if it touches.
+        `render` does the rest; a caller may run the two in separate threads (a pipeline of frames)."""
         from .backprojection import back_project
         check_pose_near_phantom(self.scene, pose)
-        timer = timer or _StageTimer()
+        timer = _StageTimer()
         with timer("backprojection"):
             projection = back_project(self.scene.probe, self.scene.box, pose)
         effects = resolve_effects(self.scene, projection.in_contact)
         if not effects.deformation:
-            return Deformation(projection, effects, None, (), None, 0.0, np.zeros(3))
+            return Deformation(pose, projection, effects, None, (), None, 0.0, np.zeros(3), timer.seconds)
         if self._mechanics is None:
             with timer("fem_precompute"):
                 self.mechanics()
@@ -148,13 +154,14 @@ class Simulator:
         def displacement(points_m):
             return displacement_at(mechanics, contact, points_m)
 
-        return Deformation(projection, effects, contact, tuple(contact.stages) if fresh else (), displacement,
-                           max_displacement, max_per_axis)
+        return Deformation(pose, projection, effects, contact, tuple(contact.stages) if fresh else (),
+                           displacement, max_displacement, max_per_axis, timer.seconds)
 
-    def simulate(self, pose: Pose) -> Frame:
+    def render(self, deformation: "Deformation") -> Frame:
+        """The scatterers in view, moved by the deformation, imaged: the frame of `deformation.pose`."""
         timer = _StageTimer()
-        scene, probe = self.scene, self.scene.probe
-        deformation = self.deform(pose, timer)
+        timer.seconds.update(deformation.stage_seconds)
+        scene, probe, pose = self.scene, self.scene.probe, deformation.pose
         effects, contact = deformation.effects, deformation.contact
         if effects.deformation:
             with timer("scatterers_deformed"):
