@@ -1,5 +1,4 @@
 """Scene loading: SI conversion, validation messages, overrides, tissue labels."""
-import math
 import subprocess
 import sys
 
