@@ -115,6 +115,8 @@ PARAMETERS = {
     "diagnostics_period_s": (1.0, _descriptor("period of the diagnostics published between frames", _D,
                                               low=0.05, high=3600.0)),
     "markers": (True, _descriptor("publish the probe and deformed-vessel markers", _B)),
+    "pipeline": (True, _descriptor("overlap the next pose's mechanics with this pose's imaging (two threads): "
+                                   "more frames per second, a little more latency per frame", _B)),
 }
 
 
@@ -142,6 +144,7 @@ class DeformusNode(Node):
         self._frames = {"tracker": p["tracker_frame"], "phantom": p["phantom_frame"], "image": p["image_frame"]}
         self._max_distance_m = p["max_distance_m"]
         self._markers_on = p["markers"]
+        self._pipeline_on = p["pipeline"]
         self._topics = {k: p[f"{k}_topic"] for k in ("pose", "image", "diagnostics", "marker")}
 
         depth = p["image_qos_depth"]
@@ -237,7 +240,7 @@ class DeformusNode(Node):
                 self._latest = job
             else:
                 self._queue.append(job)
-            self._lock.notify()
+            self._lock.notify_all()
 
     def _validate(self, msg: PoseStamped) -> Pose:
         """Pose in the phantom frame, or _Rejected with a message naming the field and the value."""
@@ -298,14 +301,17 @@ class DeformusNode(Node):
         self.get_logger().info("simulator ready")
         # A simulator that splits a frame into mechanics (deform) and imaging (render) runs as a two-stage
         # pipeline: the next pose's contact solve overlaps this pose's image, on the machine's second core.
-        pipelined = callable(getattr(simulator, "deform", None)) and callable(getattr(simulator, "render", None))
+        pipelined = (self._pipeline_on and callable(getattr(simulator, "deform", None))
+                     and callable(getattr(simulator, "render", None)))
         if pipelined:
             self._imaging_worker = threading.Thread(target=self._run_imaging, args=(simulator,),
                                                     name="deformus-imaging", daemon=True)
             self._imaging_worker.start()
         while True:
             with self._lock:
-                while not self._stop and self._latest is None and not self._queue:
+                # Take the next pose only once imaging has taken the last deformation: a deformation never
+                # waits behind another, so realtime frames stay as fresh as the two stages allow.
+                while not self._stop and (self._handoff is not None or (self._latest is None and not self._queue)):
                     self._lock.wait()
                 if self._stop:
                     return

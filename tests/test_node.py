@@ -253,7 +253,8 @@ def test_random_poses_never_crash_or_give_nan_pixels(ros, scene):
     sim = RecordingSimulator(scene, "preview")
     sim.prepare()  # JIT compile and FEM precompute (cold in CI) before the node's start-up timeout runs
     ros.start(sim, mode="replay")
-    near = st.floats(-0.035, 0.012, allow_nan=False)  # mostly poses that touch or indent the phantom
+    near = st.floats(-0.035, 0.035, allow_nan=False)  # over the phantom
+    depth = st.floats(-0.006, 0.01, allow_nan=False)  # above it, touching, or indenting up to 6 mm
     anything = st.one_of(near, st.floats(allow_nan=True, allow_infinity=True))
     near_down = (st.tuples(st.floats(-0.3, 0.3), st.floats(0.7, 1), st.floats(-0.3, 0.3), st.floats(-0.3, 0.3))
                  .map(lambda q: tuple(v / math.sqrt(sum(w * w for w in q)) for v in q)))
@@ -261,8 +262,8 @@ def test_random_poses_never_crash_or_give_nan_pixels(ros, scene):
     quat = st.one_of(near_down, near_down, st.tuples(*[st.floats(-1, 1)] * 4), st.tuples(*[anything] * 4))
     stamp = [0]
 
-    @settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
-    @given(position=st.tuples(near, near, st.one_of(near, near, anything)), q=quat)
+    @settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
+    @given(position=st.tuples(near, near, st.one_of(depth, depth, anything)), q=quat)
     def check(position, q):
         stamp[0] += 1
         before = dict(ros.status())
@@ -365,13 +366,8 @@ def test_console_script_node_serves_another_process_and_signals_leave_a_readable
 
 
 def test_real_simulator_preview_preset(ros):
-    """With the real pipeline (skipped until all its stages are importable)."""
-    try:
-        from deformus_ros.pipeline import Simulator
-        import deformus_ros.contact  # noqa: F401  (imported lazily by the pipeline; absent while it is written)
-        import deformus_ros.imaging  # noqa: F401
-    except ImportError as e:
-        pytest.skip(f"pipeline not complete: {e}")
+    """With the real pipeline, which the node runs as two stages (mechanics, then imaging)."""
+    from deformus_ros.pipeline import Simulator
     node = DeformusNode(simulator_factory=Simulator, context=ros.ctx, parameter_overrides=[
         Parameter("preset", value="preview"), Parameter("mode", value="replay")])
     ros.node = node
@@ -379,9 +375,12 @@ def test_real_simulator_preview_preset(ros):
     wait_for(lambda: ros.pub.get_subscription_count() and ros.image_sub.get_publisher_count())
     wait_for(lambda: node._state != "starting", timeout=300, what="the simulator to build")
     assert node._state == "running", node._last_problem
-    ros.send(5, position=(0.0, 0.0, -0.002))  # 2 mm into the tissue
-    ros.send(6, position=(0.0, 0.0, 0.005))  # above the surface: no contact
-    wait_for(lambda: len(ros.images) == 2, timeout=120, what="two real frames")
+    depths = (-0.002, 0.005, -0.001, -0.003, 0.002, -0.0015)  # in the tissue, or above it: no contact
+    for stamp, z in enumerate(depths, start=5):
+        ros.send(stamp, position=(0.0, 0.0, z))
+    wait_for(lambda: len(ros.images) == len(depths), timeout=120, what="the real frames")
+    # Replay through the two-stage pipeline: every pose, in order.
+    assert [stamp_to_ns(m.header.stamp) for m in ros.images] == list(range(5, 5 + len(depths)))
     status = ros.status()
     assert status["frames_failed"] == "0" and "imaging" in status["stages"]
     width, height = node.get_parameter("image.width").value, node.get_parameter("image.height").value

@@ -25,7 +25,7 @@ TARGET_HZ = 10.0
 
 
 def run(quick: bool = False, seconds: float | None = None, simulator: str = "deformus_ros.pipeline:Simulator",
-        preset: str = "preview", startup_timeout_s: float = 600.0) -> dict:
+        preset: str = "preview", startup_timeout_s: float = 600.0, pipeline: bool = True) -> dict:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseStamped
@@ -43,7 +43,8 @@ def run(quick: bool = False, seconds: float | None = None, simulator: str = "def
                OPENBLAS_NUM_THREADS="1")
     log_dir = tempfile.mkdtemp(prefix="deformus-bench-")
     node_cmd = [str(Path(sys.executable).parent / "deformus_node"), "--mode", "realtime", "--preset", preset,
-                "--ros-args", "-p", f"simulator:={simulator}", "-p", "markers:=false"]
+                "--ros-args", "-p", f"simulator:={simulator}", "-p", "markers:=false",
+                "-p", f"pipeline:={'true' if pipeline else 'false'}"]
     node = subprocess.Popen(node_cmd, env=dict(env, ROS_LOG_DIR=log_dir), stdout=subprocess.DEVNULL,
                             stderr=open(Path(log_dir) / "node.log", "w"))
     saved = {k: os.environ.get(k) for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")}
@@ -111,7 +112,7 @@ def run(quick: bool = False, seconds: float | None = None, simulator: str = "def
     dropped = int(final["poses_dropped"]) - int(counts_at_start.get("poses_dropped", 0))
     rate_hz = len(measured) / seconds
     return {
-        "preset": preset, "mode": "realtime", "pose_rate_hz": POSE_HZ, "seconds": seconds,
+        "preset": preset, "mode": "realtime", "pipeline": pipeline, "pose_rate_hz": POSE_HZ, "seconds": seconds,
         "cpu_count": os.cpu_count(), "images": len(measured), "image_rate_hz": round(rate_hz, 2),
         "latency_p50_ms": round(float(np.percentile(latency_ms, 50)), 1) if len(latency_ms) else None,
         "latency_p95_ms": round(float(np.percentile(latency_ms, 95)), 1) if len(latency_ms) else None,

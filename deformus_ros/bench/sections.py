@@ -212,12 +212,13 @@ def paper_fig_4(quick: bool):
 
 def latency(quick: bool):
     from .latency import run
-    result = run(quick)
-    keys = ("preset", "mode", "pose_rate_hz", "image_rate_hz", "latency_p50_ms", "latency_p95_ms", "drop_rate",
-            "poses_received", "poses_dropped")
-    return [{k: result[k] for k in keys}], [
+    keys = ("preset", "mode", "pipeline", "pose_rate_hz", "image_rate_hz", "latency_p50_ms", "latency_p95_ms",
+            "drop_rate", "poses_received", "poses_dropped")
+    results = [run(quick, pipeline=pipeline) for pipeline in (True, False)]
+    return [{k: r[k] for k in keys} for r in results], [
         "The node as its own process (console script), tracker and viewer in the bench process, "
-        f"{result['seconds']:g} s of a 30 Hz pose stream sweeping +-8 mm with 0-3 mm indentation."]
+        f"{results[0]['seconds']:g} s of a 30 Hz pose stream sweeping +-8 mm with 0-3 mm indentation; "
+        "pipeline = the next pose's mechanics overlaps this pose's imaging."]
 
 
 SECTIONS = [("Scatterer map", scatterer_map), ("End-to-end frames", end_to_end),
