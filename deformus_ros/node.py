@@ -261,8 +261,9 @@ class DeformusNode(Node):
         if frame_id == self._frames["tracker"]:
             pose = apply_transform(*self._transform, pose)
         box = self.scene.box
-        distance = float(np.linalg.norm(np.maximum(0.0, np.maximum(box.lower_m - pose.position_m,
-                                                                   pose.position_m - box.upper_m))))
+        with np.errstate(over="ignore"):  # a position near the float maximum gives inf: rejected below
+            distance = float(np.linalg.norm(np.maximum(0.0, np.maximum(box.lower_m - pose.position_m,
+                                                                       pose.position_m - box.upper_m))))
         if distance > self._max_distance_m:
             raise _Rejected("outside_phantom", f"pose.position: got {np.round(pose.position_m, 6).tolist()} m in "
                                                f"the phantom frame, {distance:.3g} m from the phantom box "

@@ -49,7 +49,8 @@ def unit_quaternion(wxyz, field: str = "orientation") -> np.ndarray:
         raise PoseError(f"{field}: got {list(q)}, expected 4 numbers (w, x, y, z)")
     if not np.all(np.isfinite(q)):
         raise PoseError(f"{field}: got {q.tolist()}, expected finite numbers (NaN/Inf in the quaternion)")
-    norm = float(np.linalg.norm(q))
+    with np.errstate(over="ignore"):  # a component near the float maximum overflows to inf: rejected below
+        norm = float(np.linalg.norm(q))
     if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
         raise PoseError(f"{field}: got {q.tolist()} with norm {norm:.6g}, expected a unit quaternion "
                         f"(|norm - 1| <= {QUATERNION_NORM_TOLERANCE:g})")
