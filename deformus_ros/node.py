@@ -265,7 +265,8 @@ class DeformusNode(Node):
             distance = float(np.linalg.norm(np.maximum(0.0, np.maximum(box.lower_m - pose.position_m,
                                                                        pose.position_m - box.upper_m))))
         if distance > self._max_distance_m:
-            raise _Rejected("outside_phantom", f"pose.position: got {[float(f'{v:.6g}') for v in pose.position_m]} m in "
+            position = [float(f"{v:.6g}") for v in pose.position_m]
+            raise _Rejected("outside_phantom", f"pose.position: got {position} m in "
                                                f"the phantom frame, {distance:.3g} m from the phantom box "
                                                f"(max_distance_m = {self._max_distance_m:g})")
         self._last_stamp_ns = stamp
