@@ -374,7 +374,8 @@ def _save(path, mechanics: Mechanics) -> None:
     k = mechanics.stiffness
     mass = mechanics.surface_mass
     np.savez(tmp, order=mechanics.order, k_data=k.data, k_indices=k.indices, k_indptr=k.indptr,
-             k_shape=np.array(k.shape), m_data=mass.data, m_indices=mass.indices, m_indptr=mass.indptr, seconds_keys=np.array(list(mechanics.seconds)),
+             k_shape=np.array(k.shape), m_data=mass.data, m_indices=mass.indices, m_indptr=mass.indptr,
+             seconds_keys=np.array(list(mechanics.seconds)),
              seconds_values=np.array(list(mechanics.seconds.values())),
              **{name: getattr(mechanics, name) for name in _ARRAYS})
     os.replace(tmp, path)

@@ -29,7 +29,8 @@ def effect_rows(quick: bool):
         totals = [sum(v for k, v in f.stage_seconds.items() if "." not in k) for f in per_frame]
         stage = lambda key: float(np.median([f.stage_seconds.get(key, 0.0) for f in per_frame])) * 1e3
         rows.append({"variant": name, "frame ms": float(np.median(totals)) * 1e3,
-                     "contact ms": stage("contact"), "scatterers ms": stage("scatterers_deformed") + stage("scatterers"),
+                     "contact ms": stage("contact"),
+                     "scatterers ms": stage("scatterers_deformed") + stage("scatterers"),
                      "imaging ms": stage("imaging"),
                      "scatterers imaged": int(np.median([len(f.amplitudes) for f in per_frame])),
                      "stages": " ".join(s for s in per_frame[-1].stages)})

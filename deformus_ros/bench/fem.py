@@ -82,7 +82,8 @@ def run(quick: bool = False) -> dict:
                 rows[level] = dict(nodes=q.n_nodes, tets=q.n_tets, order=mechanics.order,
                                    condensed_dofs=int(mechanics.compliance.shape[0]), min_gamma=q.min_gamma,
                                    precompute_s=cold, warm_start_s=warm, stages_s=dict(mechanics.seconds),
-                                   frame_ms=statistics.median(frame_ms), frame_p90_ms=float(np.percentile(frame_ms, 90)),
+                                   frame_ms=statistics.median(frame_ms),
+                                   frame_p90_ms=float(np.percentile(frame_ms, 90)),
                                    displacement_1e5_ms=statistics.median(field_ms),
                                    iterations=max(iterations))
         finally:

@@ -160,8 +160,9 @@ def paper_table_2(quick: bool):
             scene = _scene(f"scatterers.density_per_mm3={d}", "acquisition.elevation_slab_mm=1")
             r = uniformity(Simulator(scene, "preview"), poses_along_vessel(indentation, (-6, 6) if quick else
                                                                              (-14, -10, -6, -2, 2, 6, 10, 14)))
-            rows.append({"indentation mm": indentation, "density /mm^3": d, "undeformed (SCUS) x1e-4": r.undeformed * 1e4,
-                         "deformed x1e-4": r.deformed * 1e4, "without expansion x1e-4": r.deformed_without_expansion * 1e4,
+            rows.append({"indentation mm": indentation, "density /mm^3": d,
+                         "undeformed (SCUS) x1e-4": r.undeformed * 1e4, "deformed x1e-4": r.deformed * 1e4,
+                         "without expansion x1e-4": r.deformed_without_expansion * 1e4,
                          "deformed / undeformed": r.deformed / r.undeformed,
                          "without / undeformed": r.deformed_without_expansion / r.undeformed,
                          "void depth mm": r.void_depth_m * 1e3})
