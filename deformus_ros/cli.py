@@ -72,29 +72,21 @@ def cmd_check_scene(args) -> int:
 
 
 def inclusion_volume_m3(scene, inclusion) -> float:
-    """Monte-Carlo-free volume estimate on a regular grid (good to a few % for mm-size inclusions)."""
+    """Volume of an inclusion as written (a cylinder counted over its length inside the box, a layer over
+    the box's cross-section); overlaps with other inclusions are not subtracted."""
+    import math
+
     import numpy as np
-    from .scene import tissue_labels
-    step = 0.25e-3
-    lo, hi = scene.box.lower_m, scene.box.upper_m
-    if inclusion.kind != "layer":
-        reach = max(inclusion.outer_radius_m, *inclusion.semi_axes_m)
-        c = np.asarray(inclusion.center_m)
-        lo, hi = np.maximum(lo, c - reach), np.minimum(hi, c + reach)
-        if inclusion.kind != "sphere" and inclusion.kind != "ellipsoid":
-            axis = int(np.argmax(np.abs(inclusion.axis)))
-            lo[axis], hi[axis] = c[axis] - step * 2, c[axis] + step * 2  # per unit length, scaled below
-    grid = [np.arange(a + step / 2, b, step) for a, b in zip(lo, hi)]
-    points = np.stack(np.meshgrid(*grid, indexing="ij"), axis=-1).reshape(-1, 3)
-    labels = tissue_labels(scene, points)
-    inside = np.isin(labels, [scene.label_of(inclusion.tissue)]
-                     + ([scene.label_of(inclusion.inner_tissue)] if inclusion.inner_tissue else []))
-    volume = inside.sum() * step**3
+    box = scene.box
     if inclusion.kind in ("cylinder", "hollow_cylinder"):
-        axis = int(np.argmax(np.abs(inclusion.axis)))
-        length = min(inclusion.length_m, (scene.box.upper_m - scene.box.lower_m)[axis])
-        volume *= length / (len(grid[axis]) * step)
-    return float(volume)
+        # The box's extent along the (unit) axis bounds a cylinder that runs through the walls.
+        extent = float(np.abs(np.asarray(inclusion.axis)) @ (box.upper_m - box.lower_m))
+        return math.pi * inclusion.outer_radius_m ** 2 * min(inclusion.length_m, extent)
+    if inclusion.kind == "sphere":
+        return 4 / 3 * math.pi * inclusion.outer_radius_m ** 3
+    if inclusion.kind == "ellipsoid":
+        return 4 / 3 * math.pi * float(np.prod(inclusion.semi_axes_m))
+    return box.size_x_m * box.size_y_m * (inclusion.top_z_m - inclusion.bottom_z_m)
 
 
 def cmd_frame(args) -> int:
