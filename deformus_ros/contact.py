@@ -425,20 +425,23 @@ def _displacements_in_box(mechanics: Mechanics, result: ContactResult, pose: Pos
     return displacement_field(mechanics, result)[inside] @ pose.rotation
 
 
+def displacement_bounds_in_box(mechanics: Mechanics, result: ContactResult, pose: Pose, lower_probe_m,
+                               upper_probe_m) -> tuple[float, np.ndarray]:
+    """Largest |u|, and largest |u . axis| for each probe axis (lateral, elevation, beam), of the
+    finite-element points whose reference position, in the probe frame at `pose`, lies in the box
+    [lower, upper]. The per-axis bounds say how far the field of view must grow along each axis to catch
+    every scatterer that moves into it."""
+    u = _displacements_in_box(mechanics, result, pose, lower_probe_m, upper_probe_m)
+    if not len(u):
+        return 0.0, np.zeros(3)
+    return float(np.linalg.norm(u, axis=1).max()), np.abs(u).max(axis=0)
+
+
 def max_displacement_in_box(mechanics: Mechanics, result: ContactResult, pose: Pose,
                             lower_probe_m, upper_probe_m) -> float:
     """Largest |u| of finite-element points whose reference position, in the probe frame at `pose`, lies in
     the box [lower, upper]."""
-    u = _displacements_in_box(mechanics, result, pose, lower_probe_m, upper_probe_m)
-    return float(np.linalg.norm(u, axis=1).max()) if len(u) else 0.0
-
-
-def max_displacement_per_probe_axis(mechanics: Mechanics, result: ContactResult, pose: Pose,
-                                    lower_probe_m, upper_probe_m) -> np.ndarray:
-    """Largest |u . axis| for each probe axis (lateral, elevation, beam) over the same points: how far the
-    field of view must grow along each axis to catch every scatterer that moves into it."""
-    u = _displacements_in_box(mechanics, result, pose, lower_probe_m, upper_probe_m)
-    return np.abs(u).max(axis=0) if len(u) else np.zeros(3)
+    return displacement_bounds_in_box(mechanics, result, pose, lower_probe_m, upper_probe_m)[0]
 
 
 def element_det_f(mechanics: Mechanics, result: ContactResult) -> np.ndarray:

@@ -35,6 +35,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from deformus_ros import __version__
 from deformus_ros.paths import default_scene_path
+from deformus_ros.pipeline import check_pose_near_phantom
 from deformus_ros.pose import Pose, PoseError, apply_transform, pose_from_values, quaternion_from_rotation
 from deformus_ros.recording import (McapRecorder, diagnostics_message, frame_diagnostics, image_message, qos_yaml,
                                     stamp_to_ns)
@@ -260,15 +261,10 @@ class DeformusNode(Node):
             raise _Rejected("position" if "position" in str(e).split(":")[0] else "orientation", str(e)) from None
         if frame_id == self._frames["tracker"]:
             pose = apply_transform(*self._transform, pose)
-        box = self.scene.box
-        with np.errstate(over="ignore"):  # a position near the float maximum gives inf: rejected below
-            distance = float(np.linalg.norm(np.maximum(0.0, np.maximum(box.lower_m - pose.position_m,
-                                                                       pose.position_m - box.upper_m))))
-        if distance > self._max_distance_m:
-            position = [float(f"{v:.6g}") for v in pose.position_m]
-            raise _Rejected("outside_phantom", f"pose.position: got {position} m in "
-                                               f"the phantom frame, {distance:.3g} m from the phantom box "
-                                               f"(max_distance_m = {self._max_distance_m:g})")
+        try:
+            check_pose_near_phantom(self.scene, pose, self._max_distance_m)
+        except PoseError as e:
+            raise _Rejected("outside_phantom", f"{e} (parameter max_distance_m)") from None
         self._last_stamp_ns = stamp
         return pose
 

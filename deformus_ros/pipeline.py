@@ -73,6 +73,11 @@ class Frame:
     effects: Effects
     displacement_at: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
 
+    @property
+    def total_seconds(self) -> float:
+        """Time of the frame's stages (their `imaging.*` sub-stages are inside `imaging`)."""
+        return sum(v for k, v in self.stage_seconds.items() if "." not in k)
+
 
 @dataclass(frozen=True)
 class Deformation:
@@ -136,17 +141,16 @@ class Simulator:
         if self._mechanics is None:
             with timer("fem_precompute"):
                 self.mechanics()
-        from .contact import ContactError, displacement_at, max_displacement_in_box, max_displacement_per_probe_axis
+        from .contact import ContactError, displacement_at, displacement_bounds_in_box
         mechanics = self._mechanics
         lower, upper = field_of_view_box(self.scene)
         # Tissue that ends up in the view starts at most about as far away as the probe moved it.
         reach = projection.indentation_m + 2e-3
         try:
             contact, fresh = self._contact(pose, projection, effects, timer)
-            near = (mechanics, contact, pose, lower - reach, upper + reach)
-            with timer("displacement_field"):  # the first of these recovers the whole field (one solve)
-                max_displacement = max_displacement_in_box(*near)
-                max_per_axis = max_displacement_per_probe_axis(*near)
+            with timer("displacement_field"):  # recovers the whole field (one solve), then bounds it
+                max_displacement, max_per_axis = displacement_bounds_in_box(mechanics, contact, pose,
+                                                                            lower - reach, upper + reach)
         except ContactError as e:
             # The pose is well-formed but beyond what the small-strain model represents: reject the frame.
             raise PoseError(f"pose: {e}") from e
@@ -217,14 +221,15 @@ def _stage_order(stages: tuple[str, ...], contact_stages: tuple[str, ...]) -> tu
     return tuple(ordered)
 
 
-def check_pose_near_phantom(scene: Scene, pose: Pose) -> None:
+def check_pose_near_phantom(scene: Scene, pose: Pose, max_distance_m: float = MAX_DISTANCE_FROM_PHANTOM_M) -> None:
     """A probe face far from the phantom is a tracker glitch or a wrong frame, not a scan: reject it."""
-    nearest = np.clip(pose.position_m, scene.box.lower_m, scene.box.upper_m)
-    distance = float(np.linalg.norm(pose.position_m - nearest))
-    if distance > MAX_DISTANCE_FROM_PHANTOM_M:
-        raise PoseError(f"pose.position: got {np.round(pose.position_m * 1e3, 3).tolist()} mm, "
-                        f"{distance * 1e3:.1f} mm from the phantom; expected within "
-                        f"{MAX_DISTANCE_FROM_PHANTOM_M * 1e3:g} mm of it (wrong frame or tracker glitch?)")
+    with np.errstate(over="ignore", invalid="ignore"):  # a position near the float maximum: inf, rejected
+        nearest = np.clip(pose.position_m, scene.box.lower_m, scene.box.upper_m)
+        distance = float(np.linalg.norm(pose.position_m - nearest))
+    if not distance <= max_distance_m:
+        position_mm = [float(f"{v * 1e3:.6g}") for v in pose.position_m]
+        raise PoseError(f"pose.position: got {position_mm} mm, {distance * 1e3:.4g} mm from the phantom; "
+                        f"expected within {max_distance_m * 1e3:g} mm of it (wrong frame or tracker glitch?)")
 
 
 class _StageTimer:

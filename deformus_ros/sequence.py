@@ -68,8 +68,7 @@ def simulate_sequence(scene: Scene, poses: list[StampedPose], out_mcap: str | Pa
 def _progress(done: int, total: int, frame: Frame) -> None:
     width = 30
     filled = int(width * done / max(total, 1))
-    seconds = sum(v for k, v in frame.stage_seconds.items() if "." not in k)
-    print(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} frames, last {seconds:.2f} s",
+    print(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} frames, last {frame.total_seconds:.2f} s",
           end="", file=sys.stderr, flush=True)
 
 

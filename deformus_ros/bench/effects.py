@@ -14,6 +14,15 @@ VARIANTS = [("all (auto)", []), ("deformation off", ["effects.deformation=off"])
             ("compounding off", ["effects.compounding=off"])]
 
 
+def warm_frames(scene, preset: str, poses) -> list:
+    """The frames of `poses` from a fresh simulator, with compilation, the FEM precompute and every cache
+    warmed first (by an untimed frame at a nearby pose, which the timed frames cannot reuse)."""
+    simulator = Simulator(scene, preset)
+    simulator.prepare()
+    simulator.simulate(poses[0].moved_to(poses[0].position_m + [1e-4, 0, 0]))
+    return [simulator.simulate(pose) for pose in poses]
+
+
 def effect_rows(quick: bool):
     frames = 2 if quick else 5
     preset = "preview" if quick else "fast"
@@ -21,14 +30,9 @@ def effect_rows(quick: bool):
     poses = [p.to_pose() for p in paper_indentation_sequence(base, frames=frames)]
     rows = []
     for name, overrides in VARIANTS:
-        simulator = Simulator(load_scene(default_scene_path(), overrides), preset)
-        simulator.prepare()
-        # An untimed frame at a nearby pose warms every cache without letting the timed frames reuse it.
-        simulator.simulate(poses[0].moved_to(poses[0].position_m + [1e-4, 0, 0]))
-        per_frame = [simulator.simulate(pose) for pose in poses]
-        totals = [sum(v for k, v in f.stage_seconds.items() if "." not in k) for f in per_frame]
+        per_frame = warm_frames(load_scene(default_scene_path(), overrides), preset, poses)
         stage = lambda key: float(np.median([f.stage_seconds.get(key, 0.0) for f in per_frame])) * 1e3
-        rows.append({"variant": name, "frame ms": float(np.median(totals)) * 1e3,
+        rows.append({"variant": name, "frame ms": float(np.median([f.total_seconds for f in per_frame])) * 1e3,
                      "contact ms": stage("contact"),
                      "scatterers ms": stage("scatterers_deformed") + stage("scatterers"),
                      "imaging ms": stage("imaging"),

@@ -5,6 +5,7 @@ import numpy as np
 
 from . import PAPER_TABLE_1, median_seconds
 from ..experiments import SPECKLE_REGION_M
+from .effects import warm_frames
 from ..imaging import simulate_image, warm_up
 from ..metrics import envelope_snr, rayleigh_kl_divergence
 from ..paths import default_scene_path
@@ -49,7 +50,6 @@ def scatterer_map(quick: bool):
 def end_to_end(quick: bool):
     """Whole frames (back-projection, contact, deformed scatterers, image) per preset, on the paper's
     configuration (1 mm slab, 12.9k scatterers) and on the default scene (5 mm slab)."""
-    from ..pipeline import Simulator
     from ..trajectory import paper_indentation_sequence
     rows = []
     presets_ = ("preview", "fast") if quick else ("preview", "fast", "reference")
@@ -59,11 +59,8 @@ def end_to_end(quick: bool):
         for preset in presets_:
             if preset == "reference" and config.startswith("default"):
                 continue  # minutes per frame: the paper configuration row says enough
-            simulator = Simulator(scene, preset)
-            simulator.prepare()
-            simulator.simulate(poses[0].moved_to(poses[0].position_m + [1e-4, 0, 0]))  # warm, not reusable
-            frames = [simulator.simulate(p) for p in poses]
-            totals = [sum(v for k, v in f.stage_seconds.items() if "." not in k) for f in frames]
+            frames = warm_frames(scene, preset, poses)
+            totals = [f.total_seconds for f in frames]
             rows.append({"configuration": config, "preset": preset, "frames": len(frames),
                          "s/frame (median)": float(np.median(totals)), "frames/s": 1 / float(np.median(totals)),
                          "scatterers imaged": int(np.median([len(f.amplitudes) for f in frames]))})
