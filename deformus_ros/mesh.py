@@ -60,11 +60,6 @@ class TetMesh:
     quality: MeshQuality
     key: str  # cache key (scene section hash + mesh options)
 
-    @property
-    def top_nodes(self) -> np.ndarray:
-        """Indices of the nodes on the undeformed top surface z = 0."""
-        return np.flatnonzero(np.abs(self.nodes_m[:, 2]) <= TOP_TOLERANCE_M)
-
 
 def mesh_key(scene: Scene, embed_circles_m: tuple = ()) -> str:
     base = scene.section_hash("phantom", "inclusions", "materials", "mesh", "probe")

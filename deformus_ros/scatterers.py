@@ -31,9 +31,6 @@ class ScattererSet:
     def __len__(self) -> int:
         return len(self.amplitudes)
 
-    def subset(self, mask: np.ndarray) -> "ScattererSet":
-        return ScattererSet(self.positions_m[mask], self.amplitudes[mask], self.labels[mask])
-
 
 def field_of_view_box(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """The imaged region in the probe frame: the crop laterally and in depth, the elevation slab."""

@@ -102,10 +102,6 @@ class Probe:
     imaging_depth_m: float
 
     @property
-    def kerf_m(self) -> float:
-        return self.pitch_m - self.element_width_m
-
-    @property
     def element_x_m(self) -> np.ndarray:
         """Element centres along probe x, symmetric about the face centre."""
         return (np.arange(self.n_elements) - (self.n_elements - 1) / 2) * self.pitch_m
@@ -210,11 +206,6 @@ class Scene:
     @property
     def echogenicity_by_label(self) -> np.ndarray:
         return np.array([m.echogenicity for m in self.materials])
-
-    @property
-    def is_rigid(self) -> bool:
-        """True when the scene asks for no deformation at all (no mesh or FEM needed)."""
-        return self.effects["deformation"] == "off"
 
 
 def _pixel_centres(span: tuple[float, float], step: float) -> np.ndarray:
