@@ -226,8 +226,8 @@ def check_pose_near_phantom(scene: Scene, pose: Pose, max_distance_m: float = MA
     with np.errstate(over="ignore", invalid="ignore"):  # a position near the float maximum: inf, rejected
         nearest = np.clip(pose.position_m, scene.box.lower_m, scene.box.upper_m)
         distance = float(np.linalg.norm(pose.position_m - nearest))
+        position_mm = [float(f"{v:.6g}") for v in pose.position_m * 1e3]
     if not distance <= max_distance_m:
-        position_mm = [float(f"{v * 1e3:.6g}") for v in pose.position_m]
         raise PoseError(f"pose.position: got {position_mm} mm, {distance * 1e3:.4g} mm from the phantom; "
                         f"expected within {max_distance_m * 1e3:g} mm of it (wrong frame or tracker glitch?)")
 
