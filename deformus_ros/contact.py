@@ -60,7 +60,14 @@ class ContactResult:
     active: np.ndarray  # (B,) bool: touching the probe
     stick: np.ndarray  # (B,) bool: held at the probe's tangential motion
     surface_displacement_m: np.ndarray  # (B, 3) of the condensed points
+    surface_points_m: np.ndarray  # (B, 3) reference positions of the condensed points
     _cache: dict = field(default_factory=dict, repr=False)
+
+    def torque_about(self, point_m: np.ndarray) -> np.ndarray:
+        """Torque (3,) about `point_m` of the forces the probe exerts on the tissue, applied where the
+        tissue touches it (deformed positions), phantom frame."""
+        arm = self.surface_points_m + self.surface_displacement_m - np.asarray(point_m, dtype=float)
+        return np.cross(arm, self.nodal_forces_n).sum(axis=0)
 
 
 @dataclass(frozen=True)
@@ -112,7 +119,7 @@ def _no_contact(mechanics: Mechanics) -> ContactResult:
     b = len(mechanics.condensed_points)
     zeros = np.zeros((b, 3))
     return ContactResult(False, 0.0, np.zeros(3), 0.0, 0.0, 0.0, 0.0, 0, True, True, (), {}, zeros,
-                         np.zeros(b), np.zeros(b, bool), np.zeros(b, bool), zeros)
+                         np.zeros(b), np.zeros(b, bool), np.zeros(b, bool), zeros, mechanics.condensed_points_m)
 
 
 @dataclass
@@ -177,7 +184,8 @@ def solve_indenter(mechanics: Mechanics, indenter, translation_m: np.ndarray, in
         min_contact_pressure_pa=float(pressure[state.active].min()) if state.active.any() else 0.0,
         iterations=iterations, converged=converged, within_reach=within_reach, stages=tuple(stages),
         stage_seconds=timings, nodal_forces_n=state.forces, contact_pressure_pa=pressure,
-        active=state.active.copy(), stick=state.stick.copy(), surface_displacement_m=state.displacement)
+        active=state.active.copy(), stick=state.stick.copy(), surface_displacement_m=state.displacement,
+        surface_points_m=x)
 
 
 def _iterate(mechanics: Mechanics, indenter, s: _ActiveSet, friction_setup) -> tuple[int, bool]:

@@ -64,6 +64,8 @@ class Frame:
     stage_seconds: dict[str, float]
     indentation_m: float
     contact_force_n: np.ndarray | None  # total force of the probe on the tissue, phantom frame
+    # Torque of that force about the probe-face centre (pose.position_m), phantom frame, N m.
+    contact_torque_n_m: np.ndarray | None
     contact_area_m2: float
     max_displacement_m: float
     scatterers_probe_m: np.ndarray  # (N, 3) what was imaged, probe frame
@@ -194,6 +196,7 @@ class Simulator:
             stage_seconds=stage_seconds,
             indentation_m=float(projection.indentation_m) if projection.in_contact else 0.0,
             contact_force_n=None if contact is None else np.asarray(contact.contact_force_n, dtype=float),
+            contact_torque_n_m=None if contact is None else contact.torque_about(pose.position_m),
             contact_area_m2=0.0 if contact is None else float(contact.contact_area_m2),
             max_displacement_m=deformation.max_displacement_m,
             scatterers_probe_m=positions_probe, amplitudes=amplitudes, pose=pose,
