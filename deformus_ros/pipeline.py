@@ -15,6 +15,7 @@ from typing import Callable
 import numpy as np
 
 from . import imaging
+from .coupling import coupled_elements
 from .deformation import deformed_field_of_view
 from .pose import Pose, PoseError
 from .scatterers import fetch_box, fetch_field_of_view, field_of_view_box
@@ -22,6 +23,8 @@ from .scene import PRESETS, Scene, SceneError
 
 # A pose whose probe-face centre is further than this from the phantom cannot be a scan of it.
 MAX_DISTANCE_FROM_PHANTOM_M = 0.05
+# A beam tilted further than this from straight down (-z) does not look into the tissue.
+MAX_BEAM_TILT_DEG = 80.0
 
 
 @dataclass(frozen=True)
@@ -86,8 +89,7 @@ class Deformation:
     pose: Pose
     projection: object  # backprojection.BackProjection
     effects: Effects
-    contact: object | None  # contact.ContactResult, None when nothing deformed
-    contact_stages: tuple[str, ...]  # sub-steps the contact solve ran this frame (empty when reused)
+    contact: object | None  # mechanics.ContactResult, None when nothing deformed
     displacement_at: Callable[[np.ndarray], np.ndarray] | None  # reference points -> displacement
     max_displacement_m: float  # largest |u| near the view
     max_displacement_per_axis_m: np.ndarray  # largest |u| along each probe axis near the view
@@ -121,8 +123,8 @@ class Simulator:
 
     def mechanics(self):
         if self._mechanics is None:
-            from .fem import precompute
-            self._mechanics = precompute(self.scene)
+            from .mechanics import assembly
+            self._mechanics = assembly.precompute(self.scene)
         return self._mechanics
 
     # -------------------------------------------------------------------------------------- per pose
@@ -134,34 +136,36 @@ class Simulator:
         `render` does the rest; a caller may run the two in separate threads (a pipeline of frames)."""
         from .backprojection import back_project
         check_pose_near_phantom(self.scene, pose)
+        check_beam_into_tissue(pose)
         timer = _StageTimer()
         with timer("backprojection"):
             projection = back_project(self.scene.probe, self.scene.box, pose)
         effects = resolve_effects(self.scene, projection.in_contact)
         if not effects.deformation:
-            return Deformation(pose, projection, effects, None, (), None, 0.0, np.zeros(3), timer.seconds)
+            return Deformation(pose, projection, effects, None, None, 0.0, np.zeros(3), timer.seconds)
         if self._mechanics is None:
             with timer("fem_precompute"):
                 self.mechanics()
-        from .contact import ContactError, displacement_at, displacement_bounds_in_box
+        from .mechanics import ContactError, displacement_at, displacement_bounds_in_box
         mechanics = self._mechanics
+        try:
+            contact = self._contact(pose, projection, effects, timer)
+            # Every frame passes the contact checks here, so nothing downstream sees a bad solution.
+            contact.require_sound()
+        except ContactError as e:
+            raise PoseError(f"contact: {e}") from e
         lower, upper = field_of_view_box(self.scene)
         # Tissue that ends up in the view starts at most about as far away as the probe moved it.
         reach = projection.indentation_m + 2e-3
-        try:
-            contact, fresh = self._contact(pose, projection, effects, timer)
-            with timer("displacement_field"):  # recovers the whole field (one solve), then bounds it
-                max_displacement, max_per_axis = displacement_bounds_in_box(mechanics, contact, pose,
-                                                                            lower - reach, upper + reach)
-        except ContactError as e:
-            # The pose is well-formed but beyond what the small-strain model represents: reject the frame.
-            raise PoseError(f"pose: {e}") from e
+        field = contact.point_displacement_m
+        max_displacement, max_per_axis = displacement_bounds_in_box(mechanics, field, pose, lower - reach,
+                                                                    upper + reach)
 
         def displacement(points_m):
-            return displacement_at(mechanics, contact, points_m)
+            return displacement_at(mechanics, field, points_m)
 
-        return Deformation(pose, projection, effects, contact, tuple(contact.stages) if fresh else (),
-                           displacement, max_displacement, max_per_axis, timer.seconds)
+        return Deformation(pose, projection, effects, contact, displacement, max_displacement, max_per_axis,
+                           timer.seconds)
 
     def render(self, deformation: "Deformation") -> Frame:
         """The scatterers in view, moved by the deformation, imaged: the frame of `deformation.pose`."""
@@ -169,18 +173,22 @@ class Simulator:
         timer.seconds.update(deformation.stage_seconds)
         scene, probe, pose = self.scene, self.scene.probe, deformation.pose
         effects, contact = deformation.effects, deformation.contact
-        if effects.deformation:
-            with timer("scatterers_deformed"):
-                scatterers = deformed_field_of_view(
-                    scene, pose, deformation.displacement_at, deformation.max_displacement_per_axis_m,
-                    expand=effects.fov_expansion).scatterers
+        with timer("coupling"):
+            coupled = coupled_elements(scene, pose, deformation.displacement_at)
+        if not coupled.any():  # a probe in the air: no element sends sound into tissue, nothing echoes
+            positions_probe, amplitudes = np.zeros((0, 3)), np.zeros(0)
         else:
-            with timer("scatterers"):
-                scatterers = fetch_field_of_view(scene, pose)
-
-        echoing = scatterers.amplitudes != 0  # anechoic scatterers cost imaging time and add nothing
-        positions_probe = pose.to_probe(scatterers.positions_m[echoing])
-        amplitudes = scatterers.amplitudes[echoing]
+            if effects.deformation:
+                with timer("scatterers_deformed"):
+                    scatterers = deformed_field_of_view(
+                        scene, pose, deformation.displacement_at, deformation.max_displacement_per_axis_m,
+                        expand=effects.fov_expansion).scatterers
+            else:
+                with timer("scatterers"):
+                    scatterers = fetch_field_of_view(scene, pose)
+            echoing = scatterers.amplitudes != 0  # anechoic scatterers cost imaging time and add nothing
+            positions_probe = pose.to_probe(scatterers.positions_m[echoing])
+            amplitudes = scatterers.amplitudes[echoing]
         with timer("imaging"):
             image = imaging.simulate_image(positions_probe, amplitudes, probe, scene.acquisition, self.preset,
                                            elevation=effects.elevation, attenuation=effects.attenuation,
@@ -192,8 +200,7 @@ class Simulator:
         return Frame(
             bmode=image.bmode, envelope=image.envelope, x_m=image.x_m, z_m=image.z_m,
             angles_rad=image.angles_rad, fs_hz=image.fs_hz,
-            stages=_stage_order(tuple(timer.seconds), deformation.contact_stages),
-            stage_seconds=stage_seconds,
+            stages=tuple(timer.seconds), stage_seconds=stage_seconds,
             indentation_m=float(projection.indentation_m) if projection.in_contact else 0.0,
             contact_force_n=None if contact is None else np.asarray(contact.contact_force_n, dtype=float),
             contact_torque_n_m=None if contact is None else contact.torque_about(pose.position_m),
@@ -204,24 +211,27 @@ class Simulator:
             displacement_at=deformation.displacement_at)
 
     def _contact(self, pose: Pose, projection, effects: Effects, timer: "_StageTimer"):
-        from .contact import solve_contact
+        from .mechanics import contact as contact_mechanics
         last = self._last_contact
         if last is not None and last[0].same_as(pose) and last[1] == effects.friction:
             timer.seconds["contact_reused"] = 0.0
-            return last[2], False
-        with timer("contact"):
-            contact = solve_contact(self._mechanics, self.scene.probe, pose, projection,
-                                    self.scene.friction if effects.friction else None)
+            return last[2]
+        contact = contact_mechanics.solve_contact(self._mechanics, self.scene.probe, pose, projection,
+                                                  self.scene.friction if effects.friction else None)
+        # The solve times its own steps: contact_prepare (a new tile), contact, friction, displacement_field.
+        timer.seconds.update(contact.stage_seconds)
         self._last_contact = (pose, effects.friction, contact)
-        return contact, True
+        return contact
 
 
-def _stage_order(stages: tuple[str, ...], contact_stages: tuple[str, ...]) -> tuple[str, ...]:
-    """The stages that ran, in order, with the contact solve's own sub-steps where the solve stands."""
-    ordered: list[str] = []
-    for stage in stages:
-        ordered += [stage] + [s for s in contact_stages if s != stage] if stage == "contact" else [stage]
-    return tuple(ordered)
+def check_beam_into_tissue(pose: Pose, max_tilt_deg: float = MAX_BEAM_TILT_DEG) -> None:
+    """A beam pointing up, sideways or nearly along the skin images no tissue: a wrong orientation (the
+    identity quaternion points the beam up), not a scan. Refused wherever a pose enters."""
+    tilt_deg = float(np.degrees(np.arccos(np.clip(-pose.rotation[2, 2], -1.0, 1.0))))
+    if not tilt_deg <= max_tilt_deg:
+        raise PoseError(f"pose.orientation: the beam points {tilt_deg:.1f} deg from straight down (-z); "
+                        f"expected at most {max_tilt_deg:g} deg, into the tissue (an untilted probe is "
+                        "qw qx qy qz = 0 1 0 0; the identity 1 0 0 0 points the beam up)")
 
 
 def check_pose_near_phantom(scene: Scene, pose: Pose, max_distance_m: float = MAX_DISTANCE_FROM_PHANTOM_M) -> None:

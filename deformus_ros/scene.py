@@ -161,8 +161,13 @@ class Scatterers:
 class MeshSettings:
     level: str  # coarse | default | fine
     element_order: int  # 1 or 2; 2 for near-incompressible tissue
-    reach_x_m: float  # half-extent of the top-surface region the probe can reach (refined, condensed)
-    reach_y_m: float
+
+
+@dataclass(frozen=True)
+class Coupling:
+    """How the probe couples sound into the tissue: an element sends and receives only where the tissue
+    surface lies within the gel layer's thickness of the face (0: only where they touch)."""
+    gel_thickness_m: float = 1e-3
 
 
 @dataclass(frozen=True)
@@ -187,6 +192,7 @@ class Scene:
     mesh: MeshSettings
     effects: dict = field(hash=False)  # effect name -> auto | on | off
     tracker_to_phantom: Transform = Transform()
+    coupling: Coupling = Coupling()
     seed: int = 0
     resolved: str = field(default="", repr=False)  # canonical JSON of the resolved scene (for hashing)
 
@@ -444,12 +450,14 @@ def scene_from_dict(raw: dict, source: str = "<dict>") -> Scene:
     sc.done()
 
     me = _Reader(top.get("mesh", "section", {}), "mesh", source)
+    for retired in ("reach_x_mm", "reach_y_mm"):
+        if retired in me.data:
+            raise SceneError(f"{source}: mesh.{retired}: no longer a setting; contact is solved wherever the "
+                             "probe touches the top surface and the whole top is refined: remove the key")
     stiffest_nu = max((m.poisson_ratio for m in materials if not m.void), default=0.0)
     mesh = MeshSettings(
         me.get("level", "str", "default", lambda v: v in MESH_LEVELS, f"one of {MESH_LEVELS}"),
-        me.get("element_order", "int", 2 if stiffest_nu >= 0.49 else 1, lambda v: v in (1, 2), "1 or 2"),
-        me.get("reach_x_mm", "float", 25.0, _positive, "> 0 mm") * MM,
-        me.get("reach_y_mm", "float", 15.0, _positive, "> 0 mm") * MM)
+        me.get("element_order", "int", 2 if stiffest_nu >= 0.49 else 1, lambda v: v in (1, 2), "1 or 2"))
     me.done()
     if mesh.element_order == 1 and stiffest_nu >= 0.49:
         raise SceneError(f"{source}: mesh.element_order: got 1 with Poisson ratio {stiffest_nu}, expected 2: "
@@ -471,11 +479,17 @@ def scene_from_dict(raw: dict, source: str = "<dict>") -> Scene:
     tracker = Transform(tuple(v * MM for v in tr.get("translation_mm", "vec3", (0.0, 0.0, 0.0))),
                         tuple(v / math.sqrt(sum(w * w for w in q)) for v in q))
     tr.done()
+
+    co = _Reader(top.get("coupling", "section", {}), "coupling", source)
+    coupling = Coupling(co.get("gel_thickness_mm", "float", Coupling.gel_thickness_m / MM,
+                               lambda v: 0.0 <= v <= 20.0, "a gel layer thickness in [0, 20] mm") * MM)
+    co.done()
     top.done()
 
     return Scene(name=name, source=source, box=box, background=background, materials=materials,
                  inclusions=inclusions, probe=probe, acquisition=acquisition, friction=friction,
-                 scatterers=scatterers, mesh=mesh, effects=effects, tracker_to_phantom=tracker, seed=seed,
+                 scatterers=scatterers, mesh=mesh, effects=effects, tracker_to_phantom=tracker, coupling=coupling,
+                 seed=seed,
                  resolved=json.dumps(raw, sort_keys=True, default=str))
 
 

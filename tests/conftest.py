@@ -25,10 +25,10 @@ def scene():
 @pytest.fixture(scope="module")
 def isolated_fem_cache(tmp_path_factory):
     """A module's own mesh/FEM caches (disk and memory), so its meshes neither meet nor spoil others'."""
-    from deformus_ros import fem
+    from deformus_ros.mechanics import assembly
     patch = pytest.MonkeyPatch()
     patch.setenv("DEFORMUS_CACHE", str(tmp_path_factory.mktemp("fem-cache")))
-    fem._MEMORY.clear()
+    assembly._MEMORY.clear()
     yield
-    fem._MEMORY.clear()
+    assembly._MEMORY.clear()
     patch.undo()

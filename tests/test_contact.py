@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 import yaml
 
-from deformus_ros import contact, fem
 from deformus_ros.backprojection import back_project
+from deformus_ros.mechanics import assembly as fem
+from deformus_ros.mechanics import contact
+from deformus_ros.mechanics.fields import displacement_at, displacement_bounds_in_box
 from deformus_ros.pose import Pose, tilted_pose_mm
 from deformus_ros.scene import Friction, scene_from_dict
 
@@ -17,14 +19,13 @@ pytestmark = pytest.mark.usefixtures("isolated_fem_cache")
 
 
 def phantom(scene_path, **changes):
-    """The vessel phantom at the coarse level with the whole top surface in reach (the edge cases need
-    it), with materials or mesh changed by `changes` (dotted keys)."""
+    """The vessel phantom at the coarse level, with materials or mesh changed by `changes` (dotted keys)."""
     with open(scene_path) as f:
         raw = yaml.safe_load(f)
     with open(scene_path.parent / raw["probe"]) as f:
         raw["probe"] = yaml.safe_load(f)
     raw = copy.deepcopy(raw)
-    raw["mesh"].update(level="coarse", reach_x_mm=30, reach_y_mm=30)
+    raw["mesh"].update(level="coarse")
     for key, value in changes.items():
         node = raw
         *parents, last = key.split(".")
@@ -47,16 +48,20 @@ def solve(scene, mechanics, pose, friction="scene"):
     return bp, result
 
 
-def assert_sound(mechanics, bp, result):
+def assert_sound(scene, mechanics, bp, result):
     assert result.converged and 1 <= result.iterations <= ITERATION_LIMIT
-    u = contact.displacement_field(mechanics, result)
+    assert not result.problems
+    u = result.point_displacement_m
     assert np.all(np.isfinite(u))
     assert result.max_penetration_m <= contact.PENETRATION_TOLERANCE_M
     assert np.all(result.contact_pressure_pa >= 0) and result.min_contact_pressure_pa >= 0
     assert contact.element_det_f(mechanics, result).min() > 0
     balance = mechanics.support_reaction_n(u) + result.contact_force_n
     assert np.abs(balance).max() <= 1e-8 * max(np.linalg.norm(result.contact_force_n), 1e-30)
-    assert result.within_reach
+    # Every top-surface node, inside the solved tile or not, stays out of the probe.
+    deformed = mechanics.top_points_m + u[mechanics.top_points]
+    assert contact.ProbeIndenter(scene.probe, bp.pose).signed_distance(deformed).min() \
+        >= -contact.PENETRATION_TOLERANCE_M
 
 
 def contact_pose(scene, pose_deep: Pose, indentation_m: float) -> Pose:
@@ -70,9 +75,9 @@ def test_30_degree_tilt_touches_only_the_fillet(soft):
     pose = contact_pose(scene, tilted_pose_mm((0, 0, -5), 30), 1e-3)
     bp, result = solve(scene, mechanics, pose)
     assert bp.indentation_m == pytest.approx(1e-3)
-    assert_sound(mechanics, bp, result)
+    assert_sound(scene, mechanics, bp, result)
     assert result.stages == ("contact", "friction")
-    q = pose.to_probe(mechanics.condensed_points_m[result.active])
+    q = pose.to_probe(result.surface_points_m[result.active])
     assert np.all(np.abs(q[:, 0]) > scene.probe.face_length_m / 2 - scene.probe.fillet_radius_m)
     # friction: no node is dragged further than the probe slid
     slide = np.linalg.norm(bp.rigid_displacement(bp.contact_point_m[None])[0][:2])
@@ -98,52 +103,54 @@ def test_6_mm_indentation(soft):
     scene, mechanics = soft
     bp, result = solve(scene, mechanics, tilted_pose_mm((0, 0, -6)))
     assert bp.indentation_m == pytest.approx(6e-3)
-    assert_sound(mechanics, bp, result)
+    assert_sound(scene, mechanics, bp, result)
     assert result.normal_force_n > 0
 
 
 def test_nearly_incompressible_tissue(scene_path):
     scene = phantom(scene_path, **{"materials.soft_tissue.poisson_ratio": 0.499,
-                                   "materials.vessel_wall.poisson_ratio": 0.499,
-                                   "mesh.reach_x_mm": 21, "mesh.reach_y_mm": 4})
+                                   "materials.vessel_wall.poisson_ratio": 0.499})
     assert scene.mesh.element_order == 2
-    mechanics = fem.precompute(scene)
+    mechanics = fem.precompute(scene, refine_half_extent_m=(21e-3, 4e-3))
     bp, result = solve(scene, mechanics, tilted_pose_mm((0, 0, -3)))
-    assert_sound(mechanics, bp, result)
+    assert_sound(scene, mechanics, bp, result)
 
 
 def test_vessel_wall_1000_times_stiffer(scene_path):
     scene = phantom(scene_path, **{"materials.vessel_wall.youngs_modulus_kPa": 20000})
     mechanics = fem.precompute(scene)
     bp, result = solve(scene, mechanics, tilted_pose_mm((0, 0, -4), 5))
-    assert_sound(mechanics, bp, result)
+    assert_sound(scene, mechanics, bp, result)
 
 
 def test_grazing_contact(soft):
+    """The probe's low end only just in the skin: a few nodes under the fillet carry a small force."""
     scene, mechanics = soft
-    bp, result = solve(scene, mechanics, contact_pose(scene, tilted_pose_mm((1, 0, -2), 3), 1e-6))
-    assert bp.in_contact and bp.indentation_m == pytest.approx(1e-6)
-    if result.active.any():
-        assert_sound(mechanics, bp, result)
-    assert np.linalg.norm(result.contact_force_n) < 1e-3
+    bp, result = solve(scene, mechanics, contact_pose(scene, tilted_pose_mm((1, 0, -2), 3), 0.15e-3))
+    assert bp.in_contact and bp.indentation_m == pytest.approx(0.15e-3)
+    assert 1 <= result.active.sum() <= 12
+    assert_sound(scene, mechanics, bp, result)
+    assert 0 < result.normal_force_n < 0.02
 
 
 def test_probe_above_the_tissue_does_no_fem_work(soft, monkeypatch):
     scene, mechanics = soft
-    monkeypatch.setattr(fem.Mechanics, "displacement_from_condensed_forces",
+    monkeypatch.setattr(fem.Mechanics, "displacement_from_forces",
                         lambda *a: pytest.fail("FEM work for a probe that does not touch"))
     bp, result = solve(scene, mechanics, tilted_pose_mm((0, 0, 0.5)))
-    assert not bp.in_contact and not result.in_contact and result.stages == ()
-    u = contact.displacement_at(mechanics, result, np.array([[0, 0, -0.01], [0, 0, 0.01]]))
+    assert not bp.in_contact and not result.in_contact and result.stages == () and not result.problems
+    u = displacement_at(mechanics, result.point_displacement_m, np.array([[0, 0, -0.01], [0, 0, 0.01]]))
     assert np.array_equal(u[0], np.zeros(3)) and np.all(np.isnan(u[1]))
-    assert contact.max_displacement_in_box(mechanics, result, bp.pose, [-0.01] * 3, [0.01] * 3) == 0.0
+    largest, per_axis = displacement_bounds_in_box(mechanics, result.point_displacement_m, bp.pose,
+                                                   [-0.01] * 3, [0.01] * 3)
+    assert largest == 0.0 and not per_axis.any()
 
 
 def test_probe_half_off_the_edge(soft):
     scene, mechanics = soft
     bp, result = solve(scene, mechanics, tilted_pose_mm((30, 0, -2), 0))
     assert bp.in_contact and bp.indentation_m == pytest.approx(2e-3)
-    assert_sound(mechanics, bp, result)
+    assert_sound(scene, mechanics, bp, result)
     bp_off, off = solve(scene, mechanics, tilted_pose_mm((60, 0, -2), 0))
     assert not bp_off.in_contact and not off.in_contact
 
@@ -154,14 +161,14 @@ def test_sudden_pose_jump_is_history_free(soft):
     jumped = tilted_pose_mm((5, 0, -2), 5)
     solve(scene, mechanics, first)
     bp, after_jump = solve(scene, mechanics, jumped)
-    assert_sound(mechanics, bp, after_jump)
+    assert_sound(scene, mechanics, bp, after_jump)
     fem._MEMORY.clear()
     fresh_mechanics = fem.precompute(scene)
     _, fresh = solve(scene, fresh_mechanics, jumped)
     assert np.array_equal(after_jump.nodal_forces_n, fresh.nodal_forces_n)
     points = np.random.default_rng(1).uniform([-0.015, -0.003, -0.02], [0.015, 0.003, 0], (2000, 3))
-    assert np.array_equal(contact.displacement_at(mechanics, after_jump, points),
-                          contact.displacement_at(fresh_mechanics, fresh, points), equal_nan=True)
+    assert np.array_equal(displacement_at(mechanics, after_jump.point_displacement_m, points),
+                          displacement_at(fresh_mechanics, fresh.point_displacement_m, points), equal_nan=True)
 
 
 def test_too_deep_is_a_clear_error(soft):
@@ -171,24 +178,26 @@ def test_too_deep_is_a_clear_error(soft):
     # within the depth limit, but a 30 degree probe end pressed in that far folds the elements under it
     bp, result = solve(scene, mechanics, tilted_pose_mm((0, 0, -3), 30))
     assert result.converged and np.all(np.isfinite(result.surface_displacement_m))
+    assert any("inverts elements" in p for p in result.problems)
     with pytest.raises(contact.ContactError, match="inverts elements"):
-        contact.displacement_at(mechanics, result, np.zeros((1, 3)))
+        result.require_sound()
 
 
 def test_displacement_at_points_and_in_a_box(soft):
     scene, mechanics = soft
     pose = tilted_pose_mm((0, 0, -3))
     bp, result = solve(scene, mechanics, pose)
+    field = result.point_displacement_m
     nodes = mechanics.points_m[:500]
-    u = contact.displacement_at(mechanics, result, nodes)
-    assert np.allclose(u, contact.displacement_field(mechanics, result)[:500], atol=1e-15)
+    u = displacement_at(mechanics, field, nodes)
+    assert np.allclose(u, field[:500], atol=1e-15)
     lumen = np.array([[0.0, 0.0, -0.012], [0.0, 5e-3, -0.0125]])
-    assert np.all(np.isnan(contact.displacement_at(mechanics, result, lumen)))
+    assert np.all(np.isnan(displacement_at(mechanics, field, lumen)))
     lower, upper = np.array([-0.02, -0.003, 0]), np.array([0.02, 0.003, 0.02])
-    largest = contact.max_displacement_in_box(mechanics, result, pose, lower, upper)
+    largest, per_axis = displacement_bounds_in_box(mechanics, field, pose, lower, upper)
     q = pose.to_probe(mechanics.points_m)
     inside = np.all((q >= lower) & (q <= upper), axis=1)
-    field = contact.displacement_field(mechanics, result)
     assert largest == np.linalg.norm(field[inside], axis=1).max()
+    assert np.array_equal(per_axis, np.abs(field[inside] @ pose.rotation).max(axis=0))
     assert 0.5 * bp.indentation_m < largest <= bp.indentation_m * (1 + 1e-6)  # nothing outruns the probe
-    assert contact.max_displacement_in_box(mechanics, result, pose, lower + 1, upper + 1) == 0.0
+    assert displacement_bounds_in_box(mechanics, field, pose, lower + 1, upper + 1)[0] == 0.0

@@ -10,9 +10,11 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import yaml
 
-from deformus_ros import contact, fem
 from deformus_ros.backprojection import back_project
-from deformus_ros.mesh import build_mesh
+from deformus_ros.mechanics import assembly as fem
+from deformus_ros.mechanics import condensation, contact, solver
+from deformus_ros.mechanics.fields import displacement_at
+from deformus_ros.mechanics.mesh import build_mesh
 from deformus_ros.pose import tilted_pose_mm
 from deformus_ros.scene import scene_from_dict
 
@@ -28,12 +30,12 @@ def raw_scene(scene_path):
     return raw
 
 
-def block_scene(scene_path, size_mm, depth_mm, poisson, order, reach_mm, level="default"):
+def block_scene(scene_path, size_mm, depth_mm, poisson, order, level="default"):
     raw = copy.deepcopy(raw_scene(scene_path))
     raw["phantom"].update(size_x_mm=size_mm, size_y_mm=size_mm, depth_mm=depth_mm)
     raw["inclusions"] = []
     raw["materials"] = {"soft_tissue": {"youngs_modulus_kPa": 20, "poisson_ratio": poisson}}
-    raw["mesh"] = {"level": level, "element_order": order, "reach_x_mm": reach_mm, "reach_y_mm": reach_mm}
+    raw["mesh"] = {"level": level, "element_order": order}
     return scene_from_dict(raw)
 
 
@@ -81,13 +83,12 @@ def test_uniaxial_compression_is_exact(scene_path, order):
     """Roller bottom, a rigid plate pushing the whole top down by d: u_z = -d (z + H) / H and lateral
     expansion nu d / H exactly, so linear and quadratic elements reproduce it to solver precision."""
     size, depth, poisson, young = 20e-3, 10e-3, 0.3, 20e3
-    scene = block_scene(scene_path, 20, 10, poisson, order, 10, level="coarse")
+    scene = block_scene(scene_path, 20, 10, poisson, order, level="coarse")
     mechanics = fem.precompute(scene, bottom_support="roller")
-    assert len(mechanics.uncondensed_top_points) == 0
     d = 1e-4
     result = contact.solve_indenter(mechanics, FlatPunch(1.0, d), np.array([0, 0, -d]), d, None)
-    assert result.converged and result.active.all()
-    u = contact.displacement_field(mechanics, result)
+    assert result.converged and result.active.all() and len(result.active) == len(mechanics.top_points)
+    u = result.point_displacement_m
     x = mechanics.points_m
     strain = d / depth
     exact = np.stack([poisson * strain * (x[:, 0] + size / 2), poisson * strain * (x[:, 1] + size / 2),
@@ -104,8 +105,8 @@ def test_flat_punch_matches_sneddon(scene_path, poisson):
     """F = 2 E a d / (1 - nu^2) on a half-space; a block 200 radii wide and 100 deep, fixed at the bottom,
     stands in for it (its finite size alone adds about 1 %). Default level, P2, punch rim embedded."""
     radius, d, young = 8e-3, 1e-4, 20e3
-    scene = block_scene(scene_path, 1600, 800, poisson, 2, 9)
-    mechanics = fem.precompute(scene, embed_circles_m=((0.0, 0.0, radius),))
+    scene = block_scene(scene_path, 1600, 800, poisson, 2)
+    mechanics = fem.precompute(scene, embed_circles_m=((0.0, 0.0, radius),), refine_half_extent_m=(9e-3, 9e-3))
     result = contact.solve_indenter(mechanics, FlatPunch(radius, d), np.array([0, 0, -d]), d, None)
     sneddon = 2 * young * radius * d / (1 - poisson ** 2)
     error = result.normal_force_n / sneddon - 1
@@ -131,11 +132,11 @@ def test_condensed_solve_equals_full_solve(coarse_phantom):
     result = contact.solve_contact(mechanics, scene.probe, pose, bp, None)
     active = np.flatnonzero(result.active)
     indenter = contact.ProbeIndenter(scene.probe, pose)
-    overlap, normal = indenter.project(mechanics.condensed_points_m[active])
+    overlap, normal = indenter.project(result.surface_points_m[active])
     required = overlap * (normal @ indenter.beam)
     n = mechanics.stiffness.shape[0]
     free = np.setdiff1d(np.arange(n), mechanics.fixed_dofs)
-    dofs = mechanics.point_dofs[mechanics.condensed_points[active]]  # (A, 3)
+    dofs = mechanics.point_dofs[result.tile.points[active]]  # (A, 3)
     position = np.full(n, -1)
     position[free] = np.arange(len(free))
     rows = np.repeat(np.arange(len(active)), 3)
@@ -146,7 +147,7 @@ def test_condensed_solve_equals_full_solve(coarse_phantom):
     u = np.zeros(n)
     u[free] = solution[:len(free)]
     full = u[mechanics.point_dofs]
-    condensed = contact.displacement_field(mechanics, result)
+    condensed = result.point_displacement_m
     assert np.abs(full - condensed).max() < 1e-10 * np.abs(condensed).max()
     normal_force = np.einsum("ij,ij->i", result.nodal_forces_n[active], normal)
     assert np.abs(-solution[len(free):] - normal_force).max() < 1e-8 * np.abs(normal_force).max()
@@ -155,19 +156,62 @@ def test_condensed_solve_equals_full_solve(coarse_phantom):
 def test_precompute_is_cached_and_frames_are_deterministic(coarse_phantom, scene_path):
     scene, mechanics = coarse_phantom
     fem._MEMORY.clear()
-    code = ("import time; from deformus_ros.scene import load_scene; from deformus_ros import fem; "
+    code = ("import time; from deformus_ros.scene import load_scene; from deformus_ros.mechanics import assembly as fem; "
             f"s = load_scene({str(scene_path)!r}, ['mesh.level=coarse']); t = time.perf_counter(); "
             "m = fem.precompute(s); print(m.loaded_from_cache, time.perf_counter() - t)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out[0] == "True" and float(out[1]) < 10
     reloaded = fem.precompute(scene)
-    assert reloaded.loaded_from_cache and np.array_equal(reloaded.compliance, mechanics.compliance)
+    assert reloaded.loaded_from_cache and np.array_equal(reloaded.stiffness.data, mechanics.stiffness.data)
     pose = tilted_pose_mm((2, 1, -4), 10)
     bp = back_project(scene.probe, scene.box, pose)
     points = np.random.default_rng(0).uniform([-0.015, -0.0025, -0.02], [0.015, 0.0025, 0], (5000, 3))
-    runs = []
+    runs, results = [], []
     for m in (mechanics, reloaded, reloaded):
-        result = contact.solve_contact(m, scene.probe, pose, bp, scene.friction)
-        runs.append((result.nodal_forces_n, contact.displacement_at(m, result, points)))
+        results.append(contact.solve_contact(m, scene.probe, pose, bp, scene.friction))
+        runs.append((results[-1].nodal_forces_n, displacement_at(m, results[-1].point_displacement_m, points)))
+    # The fresh process state read the tile from the disk cache once, then kept it in memory.
+    assert results[1].tile.loaded_from_cache and "contact_prepare" in results[1].stage_seconds
+    assert "contact_prepare" not in results[2].stage_seconds
     for forces, u in runs[1:]:
         assert np.array_equal(forces, runs[0][0]) and np.array_equal(u, runs[0][1], equal_nan=True)
+
+
+def test_tiles_do_not_show_in_the_solution(coarse_phantom):
+    """Condensation onto any tile that covers the contact is exact: two different tiles give the same
+    solution to round-off, so a probe moving from one tile to the next sees no boundary."""
+    scene, mechanics = coarse_phantom
+    pose = tilted_pose_mm((3, 4, -2), 12)
+    bp = back_project(scene.probe, scene.box, pose)
+    result = contact.solve_contact(mechanics, scene.probe, pose, bp, scene.friction)
+    lower, upper = result.tile.lower_m, result.tile.upper_m
+    # The tile asked to cover its own region reaches further on every side: another condensation of the body.
+    wider, _ = condensation.contact_tile(mechanics, lower, upper)
+    assert wider.index != result.tile.index and len(wider.points) > len(result.tile.points)
+    timings = {}
+    other = contact._solve_on_tile(mechanics, wider, contact.ProbeIndenter(scene.probe, pose),
+                                   bp.rigid_displacement(bp.contact_point_m[None])[0], bp.indentation_m,
+                                   scene.friction, timings)
+    assert other.converged and result.converged
+    scale = np.abs(result.point_displacement_m).max()
+    assert np.abs(other.point_displacement_m - result.point_displacement_m).max() < 1e-9 * scale
+    assert np.allclose(other.contact_force_n, result.contact_force_n, rtol=1e-9, atol=1e-12)
+
+
+def test_scipy_fallback_gives_the_pardiso_numbers(scene_path, monkeypatch):
+    """Without MKL PARDISO, the SuperLU fallback condenses and solves to the same numbers (round-off)."""
+    if solver.backend() != "pardiso":
+        pytest.skip("PARDISO is not available here: the fallback is what every other test runs")
+    mechanics = fem.precompute(block_scene(scene_path, 20, 10, 0.3, 1, level="coarse"))
+    free = mechanics.free_dofs
+    matrix = mechanics.stiffness[free][:, free].tocsr()
+    size = 60
+    pardiso_schur = solver.schur_complement(matrix, size)
+    rhs = np.random.default_rng(3).normal(size=matrix.shape[0])
+    pardiso_u = solver.Factorisation(matrix).solve(rhs)
+    monkeypatch.setattr(solver, "_PARDISO", None)
+    assert solver.backend() == "superlu"
+    fallback_schur = solver.schur_complement(matrix, size)
+    assert np.abs(fallback_schur - pardiso_schur).max() < 1e-8 * np.abs(pardiso_schur).max()
+    fallback_u = solver.Factorisation(matrix).solve(rhs)
+    assert np.abs(fallback_u - pardiso_u).max() < 1e-8 * np.abs(pardiso_u).max()

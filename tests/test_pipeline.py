@@ -2,10 +2,11 @@
 import numpy as np
 import pytest
 
-import deformus_ros.contact as contact_module
-import deformus_ros.fem as fem_module
+import deformus_ros.mechanics.assembly as fem_module
+import deformus_ros.mechanics.contact as contact_module
+from deformus_ros.coupling import coupled_elements
 from deformus_ros.pipeline import Simulator, resolve_effects
-from deformus_ros.pose import PoseError, tilted_pose_mm
+from deformus_ros.pose import PoseError, parse_pose_mm, tilted_pose_mm
 from deformus_ros.scene import load_scene
 
 PRESET = "preview"
@@ -31,8 +32,33 @@ def test_probe_above_the_tissue_builds_and_solves_nothing(scene_path, monkeypatc
     frame = sim.simulate(tilted_pose_mm([0, 0, 3]))
     assert "contact" not in frame.stages and "fem_precompute" not in frame.stages
     assert frame.indentation_m == 0 and frame.contact_force_n is None and frame.max_displacement_m == 0
-    # The first 3 mm of the image are the gap between probe and skin: no echo there.
-    assert frame.envelope[frame.z_m < 2.5e-3].max() < 1e-3 * frame.envelope.max()
+    # 3 mm of air between probe and skin, beyond the 1 mm gel layer: nothing couples, nothing echoes.
+    assert "scatterers" not in frame.stages and len(frame.amplitudes) == 0
+    assert not frame.envelope.any() and not frame.bmode.any()
+
+
+def test_probe_above_the_skin_images_through_the_gel_layer(scene_path):
+    pose = parse_pose_mm("0 0 0.5 0 1 0 0")  # 0.5 mm above the skin, within the default 1 mm of gel
+    frame = Simulator(load_scene(scene_path), PRESET).simulate(pose)
+    assert "scatterers" in frame.stages and frame.envelope.max() > 0
+    # Nothing lies between the face and the skin; the tissue starts 0.5 mm down.
+    assert frame.scatterers_probe_m[:, 2].min() >= 0.5e-3 - 1e-12
+    without_gel = Simulator(load_scene(scene_path, ["coupling.gel_thickness_mm=0"]), PRESET).simulate(pose)
+    assert not without_gel.envelope.any()
+
+
+def test_a_tilted_probe_couples_only_where_it_touches(simulator):
+    scene = simulator.scene
+    pose = tilted_pose_mm([0, 0, -1], 10)  # the +x end is the lowest: only it reaches the skin
+    deformation = simulator.deform(pose)
+    gel = coupled_elements(scene, pose, deformation.displacement_at)
+    no_gel = coupled_elements(load_scene(scene.source, ["coupling.gel_thickness_mm=0"]), pose,
+                              deformation.displacement_at)
+    assert 0 < no_gel.sum() < gel.sum() < scene.probe.n_elements
+    for mask in (gel, no_gel):  # one contiguous run of elements at one end of the array
+        run = np.flatnonzero(mask)
+        assert np.array_equal(run, np.arange(run[0], run[-1] + 1)) and run[-1] == scene.probe.n_elements - 1
+    assert np.all(gel[no_gel])
 
 
 def test_rigid_scene_never_meshes_even_when_indented(scene_path, monkeypatch):
@@ -114,3 +140,66 @@ def test_another_process_gives_bit_identical_frames(scene_path, scene):
     for frame in (sim.simulate(tilted_pose_mm([0, 0, -1])), sim.simulate(tilted_pose_mm([2, 0, -0.5], 10))):
         here.update(frame.envelope.tobytes() + frame.scatterers_probe_m.tobytes())
     assert other == here.hexdigest()
+
+
+@pytest.mark.parametrize("pose_text", ["10 0 -2 0 1 0 0", "0 20 -2 0 1 0 0"])
+def test_contact_is_solved_anywhere_on_the_skin(simulator, pose_text):
+    """Off the centre of the phantom (once outside the old fixed window), the probe still pushes the tissue
+    with about the force it needs at the centre."""
+    centre = simulator.simulate(parse_pose_mm("0 0 -2 0 1 0 0"))
+    frame = simulator.simulate(parse_pose_mm(pose_text))
+    assert "contact" in frame.stages
+    assert frame.contact_force_n[2] < 0 and 1.2e-3 < frame.max_displacement_m <= 2e-3 * (1 + 1e-6)
+    assert abs(frame.contact_force_n[2] / centre.contact_force_n[2] - 1) < 0.2
+
+
+def test_force_is_continuous_across_tiles(simulator):
+    """Sliding along the vessel at constant indentation over a tile boundary (y = 10 mm): the force changes
+    smoothly; the change of tile does not show."""
+    forces, tiles = [], []
+    for y_mm in (8.5, 9.0, 9.5, 10.0, 10.5, 11.0):
+        deformation = simulator.deform(parse_pose_mm(f"0 {y_mm} -2 0 1 0 0"))
+        forces.append(np.linalg.norm(deformation.contact.contact_force_n))
+        tiles.append(deformation.contact.tile.index)
+    assert len(set(tiles)) == 2
+    jumps = np.abs(np.diff(forces)) / np.array(forces[:-1])
+    assert jumps.max() < 0.02
+
+
+@pytest.mark.parametrize("orientation, tilt", [("1 0 0 0", "180.0"), ("0.7071068 0.7071068 0 0", "90.0")])
+def test_a_beam_that_does_not_look_into_the_tissue_is_refused(simulator, orientation, tilt):
+    with pytest.raises(PoseError, match=f"pose.orientation: the beam points {tilt} deg from straight down"):
+        simulator.simulate(parse_pose_mm(f"0 0 -2 {orientation}"))
+
+
+def test_an_unconverged_contact_is_refused_not_imaged(simulator, monkeypatch):
+    monkeypatch.setattr(contact_module, "MAX_ACTIVE_SET_ITERATIONS", 1)
+    with pytest.raises(PoseError, match="contact: the contact active set did not converge in 1 iterations"):
+        simulator.simulate(tilted_pose_mm([0, 0.5, -2.5], 10))
+
+
+def test_a_non_finite_field_is_refused(simulator, monkeypatch):
+    real = fem_module.Mechanics.displacement_from_forces
+
+    def poisoned(self, points, forces):
+        u = real(self, points, forces)
+        u[0] = np.nan
+        return u
+
+    monkeypatch.setattr(fem_module.Mechanics, "displacement_from_forces", poisoned)
+    with pytest.raises(PoseError, match="displacement field is not finite at 1 nodes"):
+        simulator.simulate(tilted_pose_mm([0, -0.5, -2.5]))
+
+
+def test_penetration_outside_the_solved_tile_is_caught(simulator, monkeypatch):
+    """A tile chosen too small (only the deepest nodes counted, no second attempt) lets nodes outside it
+    pass into the probe: the frame check sees it and refuses the frame."""
+    monkeypatch.setattr(contact_module, "CANDIDATE_GAP_M", -1.5e-3)
+    monkeypatch.setattr(contact_module, "MAX_TILE_ATTEMPTS", 1)
+    monkeypatch.setattr("deformus_ros.mechanics.condensation.TILE_MARGIN_M", 0.0)
+    with pytest.raises(PoseError, match="the tissue penetrates the probe by"):
+        simulator.simulate(tilted_pose_mm([0, 0, -2], 25))
+    # With the retries it may take, the same pose is solved soundly on a tile that covers the contact.
+    monkeypatch.setattr(contact_module, "MAX_TILE_ATTEMPTS", 3)
+    frame = simulator.simulate(tilted_pose_mm([0, 0, -2.001], 25))
+    assert frame.contact_force_n[2] < 0

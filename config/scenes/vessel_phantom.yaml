@@ -41,8 +41,6 @@ friction:
   alpha: 0.3
 mesh:
   level: default
-  reach_x_mm: 25
-  reach_y_mm: 15
 effects:
   deformation: auto
   friction: auto
@@ -50,6 +48,8 @@ effects:
   elevation: auto
   attenuation: auto
   compounding: auto
+coupling:
+  gel_thickness_mm: 1.0  # elements image through tissue within this of the face; 0: contact only
 tracker_to_phantom:
   translation_mm: [0, 0, 0]
   rotation_wxyz: [1, 0, 0, 0]

@@ -2,8 +2,9 @@
 
     .venv/bin/python -m deformus_ros.bench.fem [--quick]   (also a section of `deformus bench`)
 
-Per level: cold precompute (mesh, assembly, Schur condensation, inverse), warm start (new process: read the
-cache, factorise), a frame's contact + friction solve, displacement at 1e5 points (field recovery, point
+Per level: cold precompute (mesh, assembly, factorisation), warm start (new process: read the
+cache, factorise), a frame's contact + friction solve with its field recovery and checks (the first frame
+also condenses its tile), displacement at 1e5 points (point
 location, interpolation), and the vessel's displacement difference to the finest level. Timings are medians;
 the machine is shared, so expect noise. Run with OPENBLAS_NUM_THREADS=1 (set here when run as a script):
 threaded BLAS on small dense blocks is slower and erratic on two busy cores.
@@ -39,7 +40,7 @@ def _vessel_points(scene) -> np.ndarray:
 
 
 def run(quick: bool = False) -> dict:
-    from deformus_ros import contact, fem
+    from deformus_ros.mechanics import assembly, contact, fields
     from deformus_ros.backprojection import back_project
     from deformus_ros.paths import default_scene_path
     from deformus_ros.scene import load_scene
@@ -55,13 +56,13 @@ def run(quick: bool = False) -> dict:
         try:
             for level in levels:
                 scene = load_scene(default_scene_path(), [f"mesh.level={level}"])
-                fem._MEMORY.clear()
+                assembly._MEMORY.clear()
                 start = time.perf_counter()
-                mechanics = fem.precompute(scene)
+                mechanics = assembly.precompute(scene)
                 cold = time.perf_counter() - start
-                fem._MEMORY.clear()
+                assembly._MEMORY.clear()
                 start = time.perf_counter()
-                mechanics = fem.precompute(scene)
+                mechanics = assembly.precompute(scene)
                 warm = time.perf_counter() - start
                 frame_ms, field_ms, iterations = [], [], []
                 for pose in _poses():
@@ -71,16 +72,17 @@ def run(quick: bool = False) -> dict:
                         result = contact.solve_contact(mechanics, scene.probe, pose, bp, scene.friction)
                         frame_ms.append(1e3 * (time.perf_counter() - start))
                         start = time.perf_counter()
-                        contact.displacement_at(mechanics, result, points)
+                        fields.displacement_at(mechanics, result.point_displacement_m, points)
                         field_ms.append(1e3 * (time.perf_counter() - start))
                     iterations.append(result.iterations)
                 pose = _poses()[1]
                 result = contact.solve_contact(mechanics, scene.probe, pose,
                                                back_project(scene.probe, scene.box, pose), scene.friction)
-                vessel_u[level] = contact.displacement_at(mechanics, result, _vessel_points(scene))
+                vessel_u[level] = fields.displacement_at(mechanics, result.point_displacement_m,
+                                                         _vessel_points(scene))
                 q = mechanics.mesh.quality
                 rows[level] = dict(nodes=q.n_nodes, tets=q.n_tets, order=mechanics.order,
-                                   condensed_dofs=int(mechanics.compliance.shape[0]), min_gamma=q.min_gamma,
+                                   condensed_dofs=int(result.tile.compliance.shape[0]), min_gamma=q.min_gamma,
                                    precompute_s=cold, warm_start_s=warm, stages_s=dict(mechanics.seconds),
                                    frame_ms=statistics.median(frame_ms),
                                    frame_p90_ms=float(np.percentile(frame_ms, 90)),
@@ -91,7 +93,7 @@ def run(quick: bool = False) -> dict:
                 os.environ.pop("DEFORMUS_CACHE", None)
             else:
                 os.environ["DEFORMUS_CACHE"] = previous
-            fem._MEMORY.clear()
+            assembly._MEMORY.clear()
     finest = vessel_u[levels[-1]]
     scale = np.nanmax(np.linalg.norm(finest, axis=1))
     for level in levels:
@@ -104,17 +106,17 @@ def run(quick: bool = False) -> dict:
 def mesh_level_rows(quick: bool):
     """`deformus bench` section: precompute, frame and displacement cost per mesh level, vessel error."""
     report = run(quick)
-    rows = [{"level": level, "nodes": r["nodes"], "element order": r["order"], "condensed DOFs": r["condensed_dofs"],
+    rows = [{"level": level, "nodes": r["nodes"], "element order": r["order"], "tile DOFs": r["condensed_dofs"],
              "precompute s": r["precompute_s"], "warm start s": r["warm_start_s"], "frame ms": r["frame_ms"],
              "frame p90 ms": r["frame_p90_ms"], "u at 1e5 points ms": r["displacement_1e5_ms"],
              "vessel diff. to finest mm": r["vessel_max_diff_um"] * 1e-3, "vessel rel. diff.": r["vessel_rel_diff"]}
             for level, r in report["levels"].items()]
     return rows, [f"Vessel displacement compared with the {report['reference_level']} level (largest vessel "
-                  f"displacement {report['vessel_max_displacement_um']:.0f} um); frame = contact + friction solve."]
+                  f"displacement {report['vessel_max_displacement_um']:.0f} um); frame = contact + friction solve, field recovery and checks."]
 
 
 def _print(report: dict) -> None:
-    print(f"{'level':8} {'nodes':>7} {'tets':>7} {'P':>2} {'cond.DOFs':>9} {'gamma':>6} {'precomp s':>9} "
+    print(f"{'level':8} {'nodes':>7} {'tets':>7} {'P':>2} {'tile DOFs':>9} {'gamma':>6} {'precomp s':>9} "
           f"{'warm s':>6} {'frame ms':>8} {'p90':>6} {'u@1e5 ms':>8} {'it':>3} "
           f"{'vessel diff um':>14} {'rel':>6}")
     for level, r in report["levels"].items():

@@ -1,4 +1,4 @@
-"""Stage A: the conforming tetrahedral mesh of the phantom (gmsh OCC), refined under the probe's reach.
+"""Stage A: the conforming tetrahedral mesh of the phantom (gmsh OCC), refined under the whole top surface.
 
 The box and its inclusions are fragmented into conforming volumes, so a 1 mm vessel wall is meshed as a
 wall rather than staircased. Each tetrahedron's material is the tissue at its centroid (`tissue_labels`);
@@ -17,17 +17,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .paths import cache_dir
-from .scene import Inclusion, Scene, tissue_labels
+from ..paths import cache_dir
+from ..scene import Inclusion, Scene, tissue_labels
 
-MESH_FORMAT_VERSION = 2
-# (element size under the reach, element size far from it), metres. The reach is the top-surface window
-# the probe can touch; everything the imaging sees lies below it.
+MESH_FORMAT_VERSION = 3
+# (element size under the top surface, element size far from it), metres. The probe can touch the top
+# anywhere, and everything the imaging sees lies below where it touches.
 LEVEL_SIZES_M = {"coarse": (2.5e-3, 12e-3), "default": (1.5e-3, 9e-3), "fine": (1.0e-3, 7e-3)}
 REFINE_DEPTH_M = 20e-3  # the image is 20 mm deep by default; the vessel sits at 12 mm
-GRADING_LAYERS = 4  # elements of one size before the size doubles, going away from the reach
+GRADING_LAYERS = 4  # elements of one size before the size doubles, going away from the refined layer
 RIM_REFINEMENT, RIM_LAYERS = 4, 3
-FAR_SIZE_FRACTION = 8  # far from the reach, elements may grow to 1/8 of the box (large validation blocks)
+FAR_SIZE_FRACTION = 8  # far from the refined layer, elements may grow to 1/8 of the box (large validation blocks)
 ELEMENTS_PER_CIRCLE = 16  # curvature sizing so a 4 mm lumen is round, not a polygon of 6 sides
 TOP_TOLERANCE_M = 1e-9
 
@@ -42,14 +42,14 @@ class MeshQuality:
     median_gamma: float
     n_poor: int  # gamma < 0.1
     min_volume_m3: float
-    size_under_reach_m: float
+    size_near_top_m: float
     size_far_m: float
     seconds: float
 
     def summary(self) -> str:
         return (f"{self.n_nodes} nodes, {self.n_tets} tets, gamma min {self.min_gamma:.3f} "
                 f"p1 {self.p01_gamma:.3f} median {self.median_gamma:.3f}, {self.n_poor} below 0.1, "
-                f"h {self.size_under_reach_m * 1e3:g}/{self.size_far_m * 1e3:g} mm, {self.seconds:.1f} s")
+                f"h {self.size_near_top_m * 1e3:g}/{self.size_far_m * 1e3:g} mm, {self.seconds:.1f} s")
 
 
 @dataclass(frozen=True)
@@ -61,27 +61,29 @@ class TetMesh:
     key: str  # cache key (scene section hash + mesh options)
 
 
-def mesh_key(scene: Scene, embed_circles_m: tuple = ()) -> str:
+def mesh_key(scene: Scene, embed_circles_m: tuple = (), refine_half_extent_m: tuple | None = None) -> str:
     base = scene.section_hash("phantom", "inclusions", "materials", "mesh", "probe")
-    if not embed_circles_m:
+    if not embed_circles_m and refine_half_extent_m is None:
         return f"v{MESH_FORMAT_VERSION}-{base}"
-    extra = json.dumps([list(map(float, c)) for c in embed_circles_m])
+    extra = json.dumps([[list(map(float, c)) for c in embed_circles_m],
+                        None if refine_half_extent_m is None else list(map(float, refine_half_extent_m))])
     return f"v{MESH_FORMAT_VERSION}-{base}-{hashlib.sha256(extra.encode()).hexdigest()[:8]}"
 
 
 def build_mesh(scene: Scene, *, embed_circles_m: tuple[tuple[float, float, float], ...] = (),
-               use_cache: bool = True) -> TetMesh:
+               refine_half_extent_m: tuple[float, float] | None = None, use_cache: bool = True) -> TetMesh:
     """Mesh the scene (or read the cached mesh).
 
     `embed_circles_m`: circles (centre x, centre y, radius) embedded in the top surface so that the mesh
-    conforms to them, e.g. the edge of a flat punch in a validation test. Not part of the scene, so it is
-    part of the cache key separately.
+    conforms to them, e.g. the edge of a flat punch in a validation test. `refine_half_extent_m`: refine only
+    |x|, |y| below these instead of the whole top surface (validation blocks hundreds of radii wide, where
+    only the middle is ever touched). Neither is part of the scene, so both are part of the cache key.
     """
-    key = mesh_key(scene, embed_circles_m)
+    key = mesh_key(scene, embed_circles_m, refine_half_extent_m)
     path = cache_dir() / f"mesh-{key}.npz"
     if use_cache and path.is_file():
         return _load(path, key)
-    mesh = _generate(scene, embed_circles_m, key)
+    mesh = _generate(scene, embed_circles_m, refine_half_extent_m, key)
     if use_cache:
         _save(path, mesh)
     return mesh
@@ -102,7 +104,7 @@ def _load(path: Path, key: str) -> TetMesh:
                        MeshQuality(**json.loads(str(data["quality"]))), key)
 
 
-def _generate(scene: Scene, embed_circles_m, key: str) -> TetMesh:
+def _generate(scene: Scene, embed_circles_m, refine_half_extent_m, key: str) -> TetMesh:
     import gmsh
 
     start = time.perf_counter()
@@ -128,7 +130,9 @@ def _generate(scene: Scene, embed_circles_m, key: str) -> TetMesh:
                 if any(_is_circle(gmsh, tag, circle) for circle in embed_circles_m)]
 
         h_far = max(h_far, float(np.max(hi - lo)) / FAR_SIZE_FRACTION)
-        _grade_from_reach(gmsh.model.mesh.field, scene, lo, hi, h_fine, h_far, rims)
+        refined = (hi[:2] if refine_half_extent_m is None
+                   else np.minimum(np.asarray(refine_half_extent_m, dtype=float), hi[:2]))
+        _grade_from_top(gmsh.model.mesh.field, refined, lo, hi, h_fine, h_far, rims)
         gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
         gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
         gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", ELEMENTS_PER_CIRCLE)
@@ -165,7 +169,7 @@ def _generate(scene: Scene, embed_circles_m, key: str) -> TetMesh:
         n_nodes=len(nodes), n_tets=len(tets), min_gamma=float(gamma.min()),
         p01_gamma=float(np.percentile(gamma, 1)), median_gamma=float(np.median(gamma)),
         n_poor=int(np.count_nonzero(gamma < 0.1)), min_volume_m3=float(np.abs(volume).min()),
-        size_under_reach_m=h_fine, size_far_m=h_far, seconds=time.perf_counter() - start)
+        size_near_top_m=h_fine, size_far_m=h_far, seconds=time.perf_counter() - start)
     return TetMesh(nodes, tets.astype(np.int64), labels.astype(np.int32), quality, key)
 
 
@@ -177,8 +181,9 @@ def _is_circle(gmsh, curve: int, circle) -> bool:
             and abs(xmax - (cx + r)) < slack and abs(ymin - (cy - r)) < slack and abs(ymax - (cy + r)) < slack)
 
 
-def _grade_from_reach(field, scene: Scene, lo, hi, h_fine: float, h_far: float, rims=()) -> None:
-    """Element size h_fine over the reach (down to REFINE_DEPTH_M), doubling every GRADING_LAYERS elements
+def _grade_from_top(field, refined_half_extent, lo, hi, h_fine: float, h_far: float, rims=()) -> None:
+    """Element size h_fine under the refined part of the top (|x|, |y| <= `refined_half_extent`, down to
+    REFINE_DEPTH_M), doubling every GRADING_LAYERS elements
     away from it, up to h_far: geometric grading, so a large block costs little beyond its refined part.
     Embedded circles (a flat punch's rim: a stress singularity the rounded probe does not have) get
     RIM_REFINEMENT times smaller elements at the rim, graded back to h_fine over RIM_LAYERS fine sizes."""
@@ -198,10 +203,10 @@ def _grade_from_reach(field, scene: Scene, lo, hi, h_fine: float, h_far: float, 
         tag = field.add("Box")
         field.setNumber(tag, "VIn", min(size, h_far))
         field.setNumber(tag, "VOut", h_far)
-        field.setNumber(tag, "XMin", max(lo[0], -scene.mesh.reach_x_m - margin))
-        field.setNumber(tag, "XMax", min(hi[0], scene.mesh.reach_x_m + margin))
-        field.setNumber(tag, "YMin", max(lo[1], -scene.mesh.reach_y_m - margin))
-        field.setNumber(tag, "YMax", min(hi[1], scene.mesh.reach_y_m + margin))
+        field.setNumber(tag, "XMin", max(lo[0], -refined_half_extent[0] - margin))
+        field.setNumber(tag, "XMax", min(hi[0], refined_half_extent[0] + margin))
+        field.setNumber(tag, "YMin", max(lo[1], -refined_half_extent[1] - margin))
+        field.setNumber(tag, "YMax", min(hi[1], refined_half_extent[1] + margin))
         field.setNumber(tag, "ZMin", max(lo[2], -REFINE_DEPTH_M - margin))
         field.setNumber(tag, "ZMax", 1.0)
         field.setNumber(tag, "Thickness", GRADING_LAYERS * size)

@@ -1,0 +1,45 @@
+"""Between stages C and D: which array elements are acoustically coupled to the tissue.
+
+Sound crosses from the probe into tissue only through contact or coupling gel; across air it is reflected
+almost entirely. An element is coupled when the (deformed) tissue surface, seen along the beam from the
+element's centre on the face, lies within the scene's gel-layer thickness of the face. Uncoupled elements
+neither transmit nor receive, so a probe held in the air shows no echoes and a tilted probe that touches with
+one end images through that end only. Gel is modelled as acoustically transparent and anechoic (its speed of
+sound and impedance are close to soft tissue's): it adds no delay and no echoes of its own.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from .pose import Pose
+from .scene import Scene
+
+# Contact is solved at the mesh nodes; between them the interpolated surface can stand off the curved fillet
+# by a few micrometres. Well below a wavelength (0.2 mm at 7.6 MHz), so still coupled.
+CONTACT_TOLERANCE_M = 20e-6
+
+
+def coupled_elements(scene: Scene, pose: Pose,
+                     displacement_at: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
+    """(n_elements,) bool, in array order: whether each element sends and receives through tissue.
+
+    `displacement_at(points)`: the tissue's displacement at reference points (NaN where there is no tissue),
+    None when nothing deformed."""
+    probe, box = scene.probe, scene.box
+    beam = pose.rotation[:, 2]
+    centres = pose.to_phantom(np.stack([probe.element_x_m, np.zeros(probe.n_elements),
+                                        np.zeros(probe.n_elements)], axis=1))
+    if beam[2] >= 0.0:  # looking up or along the skin: no surface ahead (the pipeline refuses such poses)
+        return np.zeros(probe.n_elements, dtype=bool)
+    # Along the beam from each element to the undeformed top surface z = 0 (negative: the face is below it).
+    along = -centres[:, 2] / beam[2]
+    surface = centres + along[:, None] * beam
+    surface[:, 2] = 0.0
+    on_top = (np.abs(surface[:, 0]) <= box.size_x_m / 2) & (np.abs(surface[:, 1]) <= box.size_y_m / 2)
+    if displacement_at is not None:
+        # The skin there has moved by u; its distance from the face along the beam changes by u . beam.
+        along = along + displacement_at(surface) @ beam
+    with np.errstate(invalid="ignore"):
+        return on_top & (along <= scene.coupling.gel_thickness_m + CONTACT_TOLERANCE_M)

@@ -1,0 +1,127 @@
+"""Sparse direct solves of the stiffness: MKL PARDISO through ctypes, SciPy's SuperLU as the fallback.
+
+Two operations are needed: a factorisation reused for every frame's field recovery, and the Schur
+complement of the stiffness onto a set of surface DOFs (the contact tiles' condensation). PARDISO computes
+the Schur complement directly from a partial factorisation (seconds, where solving for every column would
+take minutes). Without PARDISO (pypardiso missing, MKL not loadable) both fall back to SuperLU: slower, same
+numbers to round-off.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+
+# Frames must be bit-identical run to run. MKL (PARDISO) otherwise picks its thread count and code path
+# at run time, by load and CPU, and reorders its sums; fix both before pypardiso loads MKL.
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+os.environ.setdefault("MKL_DYNAMIC", "FALSE")
+os.environ.setdefault("MKL_CBWR", "COMPATIBLE")
+
+import numpy as np  # noqa: E402
+import scipy.linalg  # noqa: E402
+import scipy.sparse as sp  # noqa: E402
+import scipy.sparse.linalg as spla  # noqa: E402
+
+
+def _pardiso_library():
+    try:
+        import pypardiso
+        solver = pypardiso.PyPardisoSolver(mtype=2)
+        return solver._mkl_pardiso, solver._pt_type
+    except Exception:  # pypardiso missing or MKL not loadable: SciPy fallback
+        return None
+
+
+_PARDISO = _pardiso_library()
+
+
+def backend() -> str:
+    return "pardiso" if _PARDISO is not None else "superlu"
+
+
+class _Pardiso:
+    """Thin ctypes handle on MKL PARDISO for a symmetric positive definite matrix (upper triangle)."""
+
+    def __init__(self, matrix: sp.csr_matrix, schur_size: int = 0):
+        self._call_fn, pt_type = _PARDISO
+        self.pt = np.zeros(64, dtype=pt_type[1])
+        self._pt_ctype = pt_type[0]
+        self.iparm = np.zeros(64, dtype=np.int32)
+        self.iparm[0] = 1  # the values below replace the defaults
+        self.iparm[1] = 2  # METIS nested dissection (serial: the same ordering every run)
+        self.iparm[9] = 8  # pivot perturbation 1e-8
+        self.iparm[34] = 1  # zero-based indices
+        upper = sp.triu(matrix, format="csr")
+        upper.sort_indices()
+        self.n = upper.shape[0]
+        self.indptr = upper.indptr.astype(np.int32)
+        self.indices = upper.indices.astype(np.int32)
+        self.data = np.ascontiguousarray(upper.data, dtype=np.float64)
+        self.perm = np.zeros(self.n, dtype=np.int32)
+        self.schur = None
+        if schur_size:
+            self.iparm[35] = 1  # Schur complement of the last `schur_size` rows, returned dense
+            self.perm[self.n - schur_size:] = 1
+            out = np.zeros(schur_size * schur_size)
+            self._call(12, np.zeros(self.n), out)
+            self.schur = out.reshape(schur_size, schur_size)
+        else:
+            self._call(12, np.zeros(self.n), np.zeros(self.n))
+
+    def _call(self, phase: int, rhs: np.ndarray, out: np.ndarray, nrhs: int = 1):
+        error = ctypes.c_int32(0)
+        int_p, double_p = ctypes.POINTER(ctypes.c_int32), ctypes.POINTER(ctypes.c_double)
+        one = ctypes.c_int32(1)
+        self._call_fn(self.pt.ctypes.data_as(ctypes.POINTER(self._pt_ctype)), ctypes.byref(one),
+                      ctypes.byref(one), ctypes.byref(ctypes.c_int32(2)), ctypes.byref(ctypes.c_int32(phase)),
+                      ctypes.byref(ctypes.c_int32(self.n)), self.data.ctypes.data_as(double_p),
+                      self.indptr.ctypes.data_as(int_p), self.indices.ctypes.data_as(int_p),
+                      self.perm.ctypes.data_as(int_p), ctypes.byref(ctypes.c_int32(nrhs)),
+                      self.iparm.ctypes.data_as(int_p), ctypes.byref(ctypes.c_int32(0)),
+                      rhs.ctypes.data_as(double_p), out.ctypes.data_as(double_p), ctypes.byref(error))
+        if error.value != 0:
+            raise RuntimeError(f"MKL PARDISO phase {phase} failed with error {error.value}")
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        rhs = np.ascontiguousarray(rhs, dtype=np.float64)
+        out = np.zeros_like(rhs)
+        self._call(33, rhs, out)
+        return out
+
+    def __del__(self):
+        try:
+            self._call(-1, np.zeros(1), np.zeros(1))
+        except Exception:
+            pass
+
+
+class Factorisation:
+    """A factorised symmetric positive definite matrix: `solve(rhs)`."""
+
+    def __init__(self, matrix: sp.csr_matrix):
+        if _PARDISO is not None:
+            self._solver = _Pardiso(matrix)
+            self.solve = self._solver.solve
+        else:
+            self.solve = spla.splu(matrix.tocsc()).solve
+
+
+def schur_complement(ordered: sp.csr_matrix, size: int) -> np.ndarray:
+    """S = K_BB - K_BI K_II^-1 K_IB for the last `size` rows/columns of `ordered` (dense, size x size)."""
+    if _PARDISO is not None:
+        return _Pardiso(ordered, schur_size=size).schur
+    n_interior = ordered.shape[0] - size
+    k_ii = ordered[:n_interior, :n_interior].tocsc()
+    k_ib = ordered[:n_interior, n_interior:].toarray()
+    return ordered[n_interior:, n_interior:].toarray() - k_ib.T @ spla.splu(k_ii).solve(k_ib)
+
+
+def spd_inverse(matrix: np.ndarray) -> np.ndarray:
+    """Inverse of a dense symmetric positive definite matrix (Cholesky), exactly symmetric."""
+    factor, info = scipy.linalg.lapack.dpotrf(matrix, lower=False, clean=False, overwrite_a=False)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"Schur complement is not positive definite (dpotrf info {info})")
+    inverse, info = scipy.linalg.lapack.dpotri(factor, lower=False, overwrite_c=True)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"dpotri info {info}")
+    return np.triu(inverse) + np.triu(inverse, 1).T
