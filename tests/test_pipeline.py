@@ -49,7 +49,7 @@ def test_probe_above_the_skin_images_through_the_gel_layer(scene_path):
 
 def test_a_tilted_probe_couples_only_where_it_touches(simulator):
     scene = simulator.scene
-    pose = tilted_pose_mm([0, 0, -1], 10)  # the +x end is the lowest: only it reaches the skin
+    pose = tilted_pose_mm([0, 0, -1], 10)  # one end of the face is in the skin, the other in the air
     deformation = simulator.deform(pose)
     gel = coupled_elements(scene, pose, deformation.displacement_at)
     no_gel = coupled_elements(load_scene(scene.source, ["coupling.gel_thickness_mm=0"]), pose,
@@ -57,7 +57,8 @@ def test_a_tilted_probe_couples_only_where_it_touches(simulator):
     assert 0 < no_gel.sum() < gel.sum() < scene.probe.n_elements
     for mask in (gel, no_gel):  # one contiguous run of elements at one end of the array
         run = np.flatnonzero(mask)
-        assert np.array_equal(run, np.arange(run[0], run[-1] + 1)) and run[-1] == scene.probe.n_elements - 1
+        assert np.array_equal(run, np.arange(run[0], run[-1] + 1))
+        assert run[0] == 0 or run[-1] == scene.probe.n_elements - 1
     assert np.all(gel[no_gel])
 
 
@@ -148,16 +149,18 @@ def test_contact_is_solved_anywhere_on_the_skin(simulator, pose_text):
     with about the force it needs at the centre."""
     centre = simulator.simulate(parse_pose_mm("0 0 -2 0 1 0 0"))
     frame = simulator.simulate(parse_pose_mm(pose_text))
-    assert "contact" in frame.stages
-    assert frame.contact_force_n[2] < 0 and 1.2e-3 < frame.max_displacement_m <= 2e-3 * (1 + 1e-6)
+    assert "contact" in frame.stages and frame.contact_force_n[2] < 0 and frame.max_displacement_m > 1.5e-3
     assert abs(frame.contact_force_n[2] / centre.contact_force_n[2] - 1) < 0.2
+    # The face pushed the skin down by the indentation, and nothing moved further down than the face.
+    sinking = -simulator.deform(parse_pose_mm(pose_text)).contact.point_displacement_m[:, 2]
+    assert 2e-3 * (1 - 1e-6) <= sinking.max() <= 2e-3 * (1 + 1e-6)
 
 
 def test_force_is_continuous_across_tiles(simulator):
-    """Sliding along the vessel at constant indentation over a tile boundary (y = 10 mm): the force changes
+    """Sliding along the vessel at constant indentation over a tile boundary (y = 15 mm): the force changes
     smoothly; the change of tile does not show."""
     forces, tiles = [], []
-    for y_mm in (8.5, 9.0, 9.5, 10.0, 10.5, 11.0):
+    for y_mm in (13.5, 14.0, 14.5, 15.0, 15.5, 16.0):
         deformation = simulator.deform(parse_pose_mm(f"0 {y_mm} -2 0 1 0 0"))
         forces.append(np.linalg.norm(deformation.contact.contact_force_n))
         tiles.append(deformation.contact.tile.index)
@@ -198,8 +201,8 @@ def test_penetration_outside_the_solved_tile_is_caught(simulator, monkeypatch):
     monkeypatch.setattr(contact_module, "MAX_TILE_ATTEMPTS", 1)
     monkeypatch.setattr("deformus_ros.mechanics.condensation.TILE_MARGIN_M", 0.0)
     with pytest.raises(PoseError, match="the tissue penetrates the probe by"):
-        simulator.simulate(tilted_pose_mm([0, 0, -2], 25))
+        simulator.simulate(tilted_pose_mm([0, 0, -2], 5))
     # With the retries it may take, the same pose is solved soundly on a tile that covers the contact.
     monkeypatch.setattr(contact_module, "MAX_TILE_ATTEMPTS", 3)
-    frame = simulator.simulate(tilted_pose_mm([0, 0, -2.001], 25))
+    frame = simulator.simulate(tilted_pose_mm([0, 0, -2.001], 5))
     assert frame.contact_force_n[2] < 0

@@ -7,8 +7,8 @@ the top surface by condensing onto a tile that covers the nodes the probe can re
 tiles that both cover them give the same solution to round-off: tile boundaries never show in the result.
 
 Tiles are chosen as a pure function of the pose (never of what happens to be cached), so a pose always gives
-bit-identical frames: the centre of the nodes the probe can touch picks a cell of a TILE_PITCH_M grid (the
-tile's core), and the tile reaches beyond the core by the extent of those nodes plus TILE_MARGIN_M, rounded
+bit-identical frames: the centre of the nodes the probe can touch picks a cell of a TILE_PITCH_M grid centred
+on the phantom's axis (the tile's core), and the tile reaches beyond the core by the extent of those nodes plus TILE_MARGIN_M, rounded
 up to TILE_EXTENT_STEP_M. A probe sliding across the skin changes tile once per TILE_PITCH_M; a new tile costs
 one partial factorisation (seconds), is cached on disk by the stiffness' key and tile index, and the last
 MAX_TILES_IN_MEMORY are kept in memory (so memory does not grow with the distance swept).
@@ -33,7 +33,7 @@ TILE_PITCH_M = 10e-3
 TILE_EXTENT_STEP_M = 5e-3
 TILE_MARGIN_M = 3e-3
 MAX_TILES_IN_MEMORY = 3
-TILE_FORMAT_VERSION = 1
+TILE_FORMAT_VERSION = 2
 _LOCK = threading.Lock()  # the node prepares tiles in one thread while another solves
 
 
@@ -58,14 +58,15 @@ def tile_index(lower_m, upper_m) -> tuple[int, int, int, int]:
     """The tile for the x, y box [lower, upper] of the surface the probe can touch."""
     lower, upper = np.asarray(lower_m, dtype=float), np.asarray(upper_m, dtype=float)
     centre, half = (lower + upper) / 2, (upper - lower) / 2
-    core = [math.floor(c / TILE_PITCH_M) for c in centre]
+    core = [math.floor(c / TILE_PITCH_M + 0.5) for c in centre]  # cells centred on multiples of the pitch
     extension = [max(1, math.ceil((h + TILE_MARGIN_M) / TILE_EXTENT_STEP_M)) for h in half]
     return core[0], core[1], extension[0], extension[1]
 
 
 def tile_region(index: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
     core, extension = np.array(index[:2], dtype=float), np.array(index[2:], dtype=float)
-    return core * TILE_PITCH_M - extension * TILE_EXTENT_STEP_M, (core + 1) * TILE_PITCH_M + extension * TILE_EXTENT_STEP_M
+    reach = TILE_PITCH_M / 2 + extension * TILE_EXTENT_STEP_M
+    return core * TILE_PITCH_M - reach, core * TILE_PITCH_M + reach
 
 
 def contact_tile(mechanics: Mechanics, lower_m, upper_m) -> tuple[ContactTile, bool]:
