@@ -143,6 +143,8 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    if args.sweep:
+        return _demo_sweep(args)
     from .outputs import frame_title, save_contact_sheet
     from .sequence import simulate_sequence
     from .trajectory import paper_indentation_sequence, write_yaml
@@ -163,6 +165,39 @@ def cmd_demo(args) -> int:
               f"mm^2, max |u| {f.max_displacement_m * 1e3:.2f} mm, stages {', '.join(f.stages)}")
     print(f"wrote {out / 'demo.mcap'}, {out / 'contact_sheet.png'}, {out / 'demo.gif'}, {out / 'frames'}/")
     return 0
+
+
+def _demo_sweep(args) -> int:
+    """`deformus demo --sweep`: the freehand sweep along the vessel, with force and vessel depth plotted."""
+    from .outputs import frame_title, save_contact_sheet
+    from .sequence import simulate_sequence
+    from .sweep import freehand_sweep, save_sweep_plot, sweep_series
+    from .trajectory import write_yaml
+    import numpy as np
+    scene = _load_with_cli_options(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    poses = freehand_sweep(scene)
+    write_yaml(out / "trajectory.yaml", poses)
+    preset = args.preset or "preview"
+    print(f"demo: freehand sweep, {len(poses)} frames over 50 mm, preset {preset}, scene {scene.name} -> {out}/")
+    result = simulate_sequence(scene, poses, out / "sweep.mcap", preset=preset, gif=out / "sweep.gif",
+                               progress=sys.stderr.isatty())
+    every = max(1, len(result.frames) // 6)
+    sheet = result.frames[::every]
+    save_contact_sheet(out / "contact_sheet.png", sheet, [frame_title(i * every, f) for i, f in enumerate(sheet)])
+    series = sweep_series(scene, result.frames)
+    save_sweep_plot(out / "force_and_depth.png", series["distance_mm"], series["force_n"],
+                    series["vessel_depth_mm"])
+    _print_stage_table(result.frames, result.warm_up_seconds)
+    print(f"{len(result.frames)} frames, {len(result.rejected)} rejected; force {series['force_n'].min():.3f}"
+          f"..{series['force_n'].max():.3f} N, vessel top depth {np.nanmin(series['vessel_depth_mm']):.2f}.."
+          f"{np.nanmax(series['vessel_depth_mm']):.2f} mm")
+    for reason in result.rejected:
+        print(f"  rejected: {reason}", file=sys.stderr)
+    print(f"wrote {out / 'sweep.mcap'}, {out / 'contact_sheet.png'}, {out / 'sweep.gif'}, "
+          f"{out / 'force_and_depth.png'}")
+    return 2 if result.rejected else 0
 
 
 def cmd_bench(args) -> int:
@@ -202,6 +237,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("out/demo"))
     p.add_argument("--preset", choices=("reference", "fast", "preview"), default=None)
     p.add_argument("--frames", type=int, default=5)
+    p.add_argument("--sweep", action="store_true",
+                   help="instead: the freehand sweep along the vessel (50 mm at 3 mm), force and depth plotted")
     p.set_defaults(run=cmd_demo)
 
     p = sub.add_parser("bench", help="what accuracy costs in time: tables and plots")

@@ -10,6 +10,7 @@ import copy
 import hashlib
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -296,11 +297,26 @@ def load_scene(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
 def _read_yaml(path: Path) -> Any:
     try:
         with open(path) as f:
-            return yaml.safe_load(f)
+            return load_yaml(f)
     except FileNotFoundError:
         raise SceneError(f"{path}: file not found") from None
     except yaml.YAMLError as e:
         raise SceneError(f"{path}: not valid YAML: {e}") from None
+
+
+class _Yaml12Loader(yaml.SafeLoader):
+    """PyYAML follows YAML 1.1, which reads `1e6` or `2E-3` (no dot) as strings; scene files and `--set`
+    values follow YAML 1.2's core schema, where they are numbers."""
+
+
+_Yaml12Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?$|^[-+]?\.(inf|Inf|INF)$|^\.(nan|NaN|NAN)$"),
+    list("-+0123456789."))
+
+
+def load_yaml(text_or_stream) -> Any:
+    return yaml.load(text_or_stream, Loader=_Yaml12Loader)
 
 
 def apply_override(raw: dict, item: str, source: str = "<override>") -> None:
@@ -310,7 +326,7 @@ def apply_override(raw: dict, item: str, source: str = "<override>") -> None:
     key, text = item.split("=", 1)
     parts = key.strip().split(".")
     try:
-        value = yaml.safe_load(text)
+        value = load_yaml(text)
     except yaml.YAMLError:
         value = text
     node = raw

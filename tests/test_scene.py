@@ -88,3 +88,14 @@ def test_check_scene_command(scene_path):
     bad = subprocess.run([sys.executable, "-m", "deformus_ros.cli", "check-scene", str(scene_path),
                           "--set", "materials.lumen.echogenicity=-2"], capture_output=True, text=True)
     assert bad.returncode == 2 and "materials.lumen.echogenicity" in bad.stderr and "-2" in bad.stderr
+
+
+def test_exponent_numbers_without_a_dot_are_numbers(scene_path):
+    """YAML 1.1 reads `1e6` as a string; scene values and overrides follow YAML 1.2, where it is a number."""
+    s = load_scene(scene_path, ["friction.tau0_kPa=1e6", "coupling.gel_thickness_mm=5E-1"])
+    assert s.friction.tau0_pa == 1e9 and s.coupling.gel_thickness_m == 0.5e-3
+
+
+def test_retired_reach_window_is_a_clear_error(scene_path):
+    with pytest.raises(SceneError, match="mesh.reach_x_mm: no longer a setting"):
+        load_scene(scene_path, ["mesh.reach_x_mm=25"])
