@@ -225,7 +225,12 @@ SECTIONS = [("Scatterer map", scatterer_map), ("End-to-end frames", end_to_end),
             ("Plane waves", plane_waves), ("FEM mesh level", mesh_levels), ("Effects", effects),
             ("Paper Table 2: uniformity", paper_table_2), ("Paper Fig. 2: vessel under indentation", paper_fig_2),
             ("Paper Fig. 3: elevational coherence", paper_fig_3), ("Paper Fig. 4: friction", paper_fig_4),
-            ("Node latency", latency)]
+            ("Sweep: contact anywhere", sweep), ("Node latency", latency)]
+
+
+def sweep(quick: bool):
+    from .sweep import sweep_rows
+    return sweep_rows(quick)
 
 
 def plot_tradeoffs(results: dict, path) -> None:

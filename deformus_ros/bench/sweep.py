@@ -1,0 +1,85 @@
+"""Bench section "Sweep": contact anywhere on the skin, what it costs along a freehand sweep.
+
+Three measurements on the default phantom, `preview` imaging:
+- first contact in an area not yet prepared: each tile's condensation, built cold (an empty tile cache);
+- per-frame cost along the freehand sweep (`config/trajectories/freehand_sweep.yaml`'s motion), once every
+  tile it needs exists: contact + friction, field recovery and checks, scatterers, imaging, end to end;
+- force continuity: a slide along the vessel at a constant 3 mm, 0.5 mm steps, across tile boundaries:
+  the largest change of force between neighbouring poses (target: below 2 %).
+"""
+from __future__ import annotations
+
+import os
+import statistics
+import tempfile
+import time
+
+import numpy as np
+
+
+def sweep_rows(quick: bool):
+    from ..mechanics.condensation import TILE_PITCH_M
+    from ..paths import default_scene_path
+    from ..pipeline import Simulator
+    from ..pose import parse_pose_mm
+    from ..scene import load_scene
+    from ..sweep import freehand_sweep
+
+    scene = load_scene(default_scene_path())
+    simulator = Simulator(scene, "preview")
+    simulator.prepare()
+    length_mm = 6.0 if quick else 50.0
+    poses = [p.to_pose() for p in freehand_sweep(scene, length_mm=length_mm)]
+    slide_mm = np.arange(-length_mm / 2, length_mm / 2 + 1e-9, 0.5)
+
+    previous = os.environ.get("DEFORMUS_CACHE")
+    prepare_s, forces = [], []
+    with tempfile.TemporaryDirectory() as cold:
+        os.environ["DEFORMUS_CACHE"] = cold  # the stiffness is in memory; tiles are built from nothing
+        simulator.mechanics()._runtime.pop("tiles", None)
+        try:
+            for y in slide_mm:
+                deformation = simulator.deform(parse_pose_mm(f"0 {y:.3f} -3 0 1 0 0"))
+                if "contact_prepare" in deformation.stage_seconds:
+                    prepare_s.append(deformation.stage_seconds["contact_prepare"])
+                forces.append(float(np.linalg.norm(deformation.contact.contact_force_n)))
+            for pose in poses:  # the sweep's own tiles, so that the timed pass below prepares nothing
+                simulator.deform(pose)
+            frames = []
+            for pose in poses:
+                start = time.perf_counter()
+                frame = simulator.simulate(pose)
+                frames.append((frame, time.perf_counter() - start))
+        finally:
+            if previous is None:
+                os.environ.pop("DEFORMUS_CACHE", None)
+            else:
+                os.environ["DEFORMUS_CACHE"] = previous
+    jumps = np.abs(np.diff(forces)) / np.array(forces[:-1])
+    stage_ms = {name: statistics.median(1e3 * f.stage_seconds.get(name, 0.0) for f, _ in frames)
+                for name in ("contact", "friction", "displacement_field", "scatterers_deformed", "imaging")}
+    rows = [{"measure": "first contact in a new area (tile condensation, cold), s",
+             "median": statistics.median(prepare_s) if prepare_s else 0.0,
+             "max": max(prepare_s, default=0.0), "count": len(prepare_s), "target": "<= 15"},
+            {"measure": "sweep frame end to end, ms", "median": statistics.median(1e3 * t for _, t in frames),
+             "max": max(1e3 * t for _, t in frames), "count": len(frames), "target": ""},
+            {"measure": "sweep frame contact + friction, ms",
+             "median": stage_ms["contact"] + stage_ms["friction"],
+             "max": max(1e3 * (f.stage_seconds.get("contact", 0) + f.stage_seconds.get("friction", 0))
+                        for f, _ in frames), "count": len(frames), "target": "<= 30"},
+            {"measure": "sweep frame field recovery + checks, ms", "median": stage_ms["displacement_field"],
+             "max": max(1e3 * f.stage_seconds.get("displacement_field", 0) for f, _ in frames),
+             "count": len(frames), "target": ""},
+            {"measure": "sweep frame deformed scatterers, ms", "median": stage_ms["scatterers_deformed"],
+             "max": max(1e3 * f.stage_seconds.get("scatterers_deformed", 0) for f, _ in frames),
+             "count": len(frames), "target": ""},
+            {"measure": "sweep frame imaging (preview), ms", "median": stage_ms["imaging"],
+             "max": max(1e3 * f.stage_seconds.get("imaging", 0) for f, _ in frames), "count": len(frames),
+             "target": ""},
+            {"measure": "force change between poses 0.5 mm apart at 3 mm, %",
+             "median": 100 * float(np.median(jumps)), "max": 100 * float(jumps.max()), "count": len(jumps),
+             "target": "< 2"}]
+    notes = [f"Slide {slide_mm[0]:g}..{slide_mm[-1]:g} mm along the vessel; tiles change every "
+             f"{TILE_PITCH_M * 1e3:g} mm; force {min(forces):.3f}..{max(forces):.3f} N.",
+             f"Sweep: {len(frames)} frames over {length_mm:g} mm with hand variability, preview preset."]
+    return rows, notes
