@@ -39,12 +39,27 @@ class BackProjection:
 
 def probe_signed_distance(probe: Probe, pose: Pose, points_m: np.ndarray) -> np.ndarray:
     """Signed distance (m) from phantom-frame points (N x 3) to the probe body: negative inside."""
+    return probe_surface_projection(probe, pose, points_m)[0]
+
+
+def probe_surface_projection(probe: Probe, pose: Pose, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance (m, negative inside) from phantom-frame points (N x 3) to the probe body, and the
+    body's outward unit normal at each point's closest surface point (N x 3, phantom frame): the closest
+    surface point is `points - distance * normal`."""
     q = pose.to_probe(np.asarray(points_m, dtype=float).reshape(-1, 3))
     half = np.array([probe.face_length_m / 2, probe.face_width_m / 2, probe.body_height_m / 2])
     r = probe.fillet_radius_m
-    d = np.abs(q - np.array([0.0, 0.0, -half[2]])) - (half - r)
-    outside = np.linalg.norm(np.maximum(d, 0.0), axis=1)
-    return outside + np.minimum(d.max(axis=1), 0.0) - r
+    centred = q - np.array([0.0, 0.0, -half[2]])
+    d = np.abs(centred) - (half - r)
+    beyond = np.maximum(d, 0.0)
+    outside = np.linalg.norm(beyond, axis=1)
+    distance = outside + np.minimum(d.max(axis=1), 0.0) - r
+    # Outside the core box (the body shrunk by the fillet) the normal points from the core's nearest point;
+    # inside it, along the axis whose face is nearest.
+    nearest_axis = np.eye(3)[np.argmax(d, axis=1)]
+    direction = np.where(outside[:, None] > 0, beyond / np.maximum(outside, 1e-300)[:, None], nearest_axis)
+    normal = np.where(centred < 0, -1.0, 1.0) * direction
+    return distance, normal @ pose.rotation.T
 
 
 def lower_surface(probe: Probe, x_m: np.ndarray, y_m: np.ndarray):

@@ -52,6 +52,19 @@ class FlatPunch:
         overlap = np.where(r <= self.radius * (1 + 1e-9), points[:, 2] + self.depth, -np.inf)
         return overlap, np.broadcast_to(self.beam, points.shape).copy()
 
+    def closest(self, points):
+        """Signed distance and the outward normal of the punch's surface nearest each point."""
+        radial = np.hypot(points[:, 0], points[:, 1]) - self.radius
+        below = -(points[:, 2] + self.depth)
+        corner = (radial > 0) & (below > 0)
+        length = np.hypot(radial, below)
+        towards_side = np.where(corner, radial / np.where(corner, length, 1), (radial >= below) * 1.0)
+        towards_face = np.where(corner, below / np.where(corner, length, 1), (radial < below) * 1.0)
+        rho = np.maximum(np.hypot(points[:, 0], points[:, 1]), 1e-300)
+        outward = np.stack([points[:, 0] / rho, points[:, 1] / rho, np.zeros(len(points))], axis=1)
+        normal = towards_side[:, None] * outward + towards_face[:, None] * self.beam
+        return self.signed_distance(points), normal
+
     def signed_distance(self, points):
         radial = np.hypot(points[:, 0], points[:, 1]) - self.radius
         below = -(points[:, 2] + self.depth)
@@ -131,9 +144,9 @@ def test_condensed_solve_equals_full_solve(coarse_phantom):
     bp = back_project(scene.probe, scene.box, pose)
     result = contact.solve_contact(mechanics, scene.probe, pose, bp, None)
     active = np.flatnonzero(result.active)
-    indenter = contact.ProbeIndenter(scene.probe, pose)
-    overlap, normal = indenter.project(result.surface_points_m[active])
-    required = overlap * (normal @ indenter.beam)
+    # The converged constraints: each contact node on the probe's tangent plane at its closest point.
+    normal = result.contact_normals[active]
+    required = np.einsum("ij,ij->i", result.surface_displacement_m[active], normal)
     n = mechanics.stiffness.shape[0]
     free = np.setdiff1d(np.arange(n), mechanics.fixed_dofs)
     dofs = mechanics.point_dofs[result.tile.points[active]]  # (A, 3)

@@ -31,7 +31,9 @@ from .solver import schur_complement, spd_inverse
 
 TILE_PITCH_M = 10e-3
 TILE_EXTENT_STEP_M = 5e-3
-TILE_MARGIN_M = 3e-3
+# With this margin the L11-5v's footprint (nodes within +-2.5 mm of the face centre in elevation, +-19 mm
+# laterally) sits mid-step of the extension ladder, so hand tremor does not flip a sweep between tile sizes.
+TILE_MARGIN_M = 4.5e-3
 MAX_TILES_IN_MEMORY = 3
 TILE_FORMAT_VERSION = 2
 _LOCK = threading.Lock()  # the node prepares tiles in one thread while another solves

@@ -5,9 +5,12 @@ unknowns are the normal contact forces of the nodes touching the probe (and, for
 forces of the nodes that stick). An active set is iterated until no node penetrates the probe and no contact
 node pulls:
 
-- Normal contact: a node under the probe face is projected along the beam onto the probe's lower surface;
-  it must reach that surface's tangent plane (u . nu = delta (n . nu), delta the overlap along the beam,
-  nu the probe's outward normal there). The probe is convex, so a node on the tangent plane is outside it.
+- Normal contact on the true surface: a contact node is held on the tangent plane of the probe at the
+  probe's surface point closest to the node's current, deformed position (u . nu = (c - x) . nu, nu the
+  outward normal at the closest point c), re-projected at every iteration until the nodes lie on the probe.
+  The probe is convex, so a node on a tangent plane is outside it. (A plane frozen where the undeformed node
+  projects along the beam would push a tilted probe's tissue sideways.) The first active set is the nodes
+  the undeformed surface has inside the probe, projected along the beam.
 - Adhesion friction (Adams): tangential traction tau = tau0 + alpha p on every contact node, along the
   probe's tangential motion. "Tangential" is in the plane of the undeformed top surface: the probe's motion
   from the reference pose, minus its component along the surface normal z. A node whose tangential
@@ -27,15 +30,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backprojection import BackProjection, lower_surface, probe_signed_distance
+from ..backprojection import BackProjection, lower_surface, probe_surface_projection
 from ..pose import Pose
 from ..scene import Friction, Probe
 from .assembly import Mechanics
 from .condensation import TILE_MARGIN_M, ContactTile, contact_tile
 from .fields import deformation_gradient_det
 
-PENETRATION_TOLERANCE_M = 1e-9
-MAX_ACTIVE_SET_ITERATIONS = 50  # per stage; the hard-case tests converge in far fewer
+# A contact node counts as on the probe's surface within this (0.1 um: a thousandth of a pixel); deeper is
+# penetration, refused in every frame.
+PENETRATION_TOLERANCE_M = 1e-7
+# Per stage. Re-projecting onto the curved fillet converges linearly, about four iterations per decade of the
+# tolerance; the hard-case tests take 20-40.
+MAX_ACTIVE_SET_ITERATIONS = 100
 # Beyond this fraction of the phantom's depth a small-strain model is meaningless: refused with an error.
 MAX_INDENTATION_FRACTION = 0.25
 # Top-surface nodes up to this far below the probe's lower surface (along the beam) may be drawn into
@@ -68,6 +75,7 @@ class ContactResult:
     contact_pressure_pa: np.ndarray  # (B,)
     active: np.ndarray  # (B,) bool: touching the probe
     stick: np.ndarray  # (B,) bool: held at the probe's tangential motion
+    contact_normals: np.ndarray  # (B, 3) the probe's outward normal each contact node is held along
     surface_displacement_m: np.ndarray  # (B, 3) of the tile's points
     surface_points_m: np.ndarray  # (B, 3) reference positions of the tile's points
     point_displacement_m: np.ndarray | None  # (P, 3) at every finite-element point; None: nothing moved
@@ -118,7 +126,11 @@ class ProbeIndenter:
         return height - q[:, 2], normal @ self.pose.rotation.T
 
     def signed_distance(self, points_m: np.ndarray) -> np.ndarray:
-        return probe_signed_distance(self.probe, self.pose, points_m)
+        return probe_surface_projection(self.probe, self.pose, points_m)[0]
+
+    def closest(self, points_m: np.ndarray):
+        """Signed distance and the outward normal at the closest point of the probe's surface."""
+        return probe_surface_projection(self.probe, self.pose, points_m)
 
 
 def solve_contact(mechanics: Mechanics, probe: Probe, pose: Pose, back_projection: BackProjection,
@@ -147,7 +159,7 @@ def _no_contact(in_contact: bool, indentation_m: float = 0.0, stage_seconds: dic
     none3, none1 = np.zeros((0, 3)), np.zeros(0)
     return ContactResult(in_contact, indentation_m, np.zeros(3), 0.0, 0.0, 0.0, 0.0, 0, True, 1.0, (),
                          stage_seconds or {}, None, none3, none1, none1.astype(bool), none1.astype(bool),
-                         none3, none3, None)
+                         none3, none3, none3, None)
 
 
 @dataclass
@@ -170,7 +182,8 @@ def solve_indenter(mechanics: Mechanics, indenter, translation_m: np.ndarray, in
     """The contact solve for any convex rigid indenter moving by `translation_m` from first contact, on the
     tile that covers the top-surface nodes it can reach.
 
-    `indenter` needs `beam` (unit direction into the tissue), `project(points)` and `signed_distance(points)`
+    `indenter` needs `beam` (unit direction into the tissue), `project(points)`, `signed_distance(points)` and
+    `closest(points)`
     as `ProbeIndenter` has them (a validation test passes a flat punch).
     """
     timings: dict[str, float] = {}
@@ -240,12 +253,14 @@ def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, translatio
         min_contact_pressure_pa=float(pressure[state.active].min()) if state.active.any() else 0.0,
         iterations=iterations, converged=converged, min_det_f=min_det_f, stages=tuple(stages),
         stage_seconds=timings, tile=tile, nodal_forces_n=state.forces, contact_pressure_pa=pressure,
-        active=state.active.copy(), stick=state.stick.copy(), surface_displacement_m=state.displacement,
+        active=state.active.copy(), stick=state.stick.copy(), contact_normals=state.normal,
+        surface_displacement_m=state.displacement,
         surface_points_m=x, point_displacement_m=field)
 
 
 def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction_setup) -> tuple[int, bool]:
-    """Semi-smooth active-set iterations on the condensed system until the sets stop changing.
+    """Semi-smooth active-set iterations on the condensed system until the sets stop changing and every
+    contact node lies on the probe's surface (within PENETRATION_TOLERANCE_M of its closest point).
 
     With friction, a node on the rim of the contact can cycle: inactive, it is dragged into the probe; active,
     its adhesion tau0 (which does not vanish with the pressure) pulls it off. Such a node, penetrating again
@@ -274,12 +289,16 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction_setup) -> tupl
             s.released |= pulling
             changed = True
         deformed = x + s.displacement
-        penetrating = ~s.active & ~pulling & (indenter.signed_distance(deformed) < -PENETRATION_TOLERANCE_M)
-        if penetrating.any():
-            overlap, normal = indenter.project(deformed[penetrating])
-            surface_point = deformed[penetrating] + np.maximum(overlap, 0.0)[:, None] * indenter.beam
-            s.normal[penetrating] = normal
-            s.required[penetrating] = np.einsum("ij,ij->i", surface_point - x[penetrating], normal)
+        distance, normal = indenter.closest(deformed)
+        penetrating = ~s.active & ~pulling & (distance < -PENETRATION_TOLERANCE_M)
+        # Contact on the true surface: each contact node is held on the tangent plane at the probe's point
+        # closest to where the node is now, re-projected every iteration until the nodes lie on the probe.
+        off_surface = s.active & (np.abs(distance) > PENETRATION_TOLERANCE_M)
+        holding = s.active | penetrating
+        if off_surface.any() or penetrating.any():
+            surface_point = deformed[holding] - distance[holding, None] * normal[holding]
+            s.normal[holding] = normal[holding]
+            s.required[holding] = np.einsum("ij,ij->i", surface_point - x[holding], normal[holding])
             s.active |= penetrating
             if friction_setup is not None:
                 s.grazing |= penetrating & s.released
