@@ -40,7 +40,9 @@ friction:
   tau0_kPa: 0.5
   alpha: 0.3
 mesh:
-  level: default
+  # Four times the skin of the 60 mm phantom: at the default 1.5 mm level its stiffness has 232k DOFs
+  # (factorisation about 60 s, 0.36 s per frame of field recovery, 3.9 GB); coarse keeps a frame real-time.
+  level: coarse
 effects:
   deformation: auto
   friction: auto
