@@ -209,15 +209,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("bench/results"))
     p.set_defaults(run=cmd_bench)
 
-    for name, target in (("node", "main"), ("replay", "replay_main")):
-        p = sub.add_parser(name, help=f"the ROS 2 {'simulator node' if name == 'node' else 'pose replay'}",
-                           add_help=False)
-        p.set_defaults(ros_entry=target)
+    for name, help_text in (("node", "the ROS 2 simulator node"), ("replay", "publish a recording's poses")):
+        p = sub.add_parser(name, help=help_text, add_help=False)
+        p.set_defaults(ros_entry=name)
 
     args, rest = parser.parse_known_args(argv)
     if getattr(args, "ros_entry", None):
-        from . import node
-        return getattr(node, args.ros_entry)(rest) or 0
+        import importlib
+        return importlib.import_module(f".{args.ros_entry}", __package__).main(rest) or 0
     if rest:
         parser.error(f"unrecognised arguments: {' '.join(rest)}")
     try:

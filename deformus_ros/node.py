@@ -1,55 +1,121 @@
-"""The ROS 2 node `deformus_node`: probe poses in, B-mode images (plus diagnostics and markers) out.
+"""The ROS 2 node `deformus_node`: probe poses in; B-mode images, probe wrench, markers, diagnostics out.
 
-Threads: the executor thread only validates, records and hands over poses; one worker thread owns the
-simulator (built there, so a slow mesh/FEM precompute does not block the node) and publishes results. In
-`realtime` mode the hand-over slot holds only the newest pose and every pose it replaces is counted as
-dropped; in `replay` mode poses wait in an unbounded FIFO so that every one is simulated, in order.
+A thin adapter: `acceptance.PoseAcceptance` decides which poses are simulated, `scheduling.FrameScheduler`
+runs them (off the executor: a first contact in a new area can take seconds), `markers` and `recording`
+build the messages. This module holds the parameters, their runtime changes, the publishers, the scene
+reload service, the diagnostics and the logs.
 """
 from __future__ import annotations
 
 import argparse
+import copy
+import difflib
 import importlib
-import math
+import json
 import sys
 import threading
 import time
-import traceback
-from collections import Counter, deque
-from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 import rclpy
-import rclpy.duration
 import rclpy.utilities
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import Point, PoseStamped
-from sensor_msgs.msg import Image
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType)
+from geometry_msgs.msg import PoseStamped, WrenchStamped
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
+                                SetParametersResult)
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import (HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data)
-from visualization_msgs.msg import Marker, MarkerArray
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
 
-from deformus_ros import __version__
-from deformus_ros.paths import default_scene_path
-from deformus_ros.pipeline import check_pose_near_phantom
-from deformus_ros.pose import Pose, PoseError, apply_transform, pose_from_values, quaternion_from_rotation
-from deformus_ros.recording import (McapRecorder, diagnostics_message, frame_diagnostics, image_message, qos_yaml,
-                                    stamp_to_ns)
-from deformus_ros.scene import PRESETS, Scene, SceneError, load_scene
+from .acceptance import PoseAcceptance, PoseRejected, transform_from_values
+from .markers import frame_markers
+from .paths import default_scene_path
+from .pose import PoseError
+from .recording import (McapRecorder, diagnostics_message, frame_diagnostics, geometry_values, image_geometry,
+                        image_message, probe_wrench, qos_yaml, recording_metadata, stamp_to_ns, wrench_message)
+from .scene import PRESETS, Scene, SceneError, load_scene
+from .scheduling import MODES, PREPARATION_STAGES, FrameScheduler, Job, Listener, period_status
 
-MODES = ("realtime", "replay")
 POSE_QOS = ("auto", "sensor_data", "reliable")
 IMAGE_QOS = ("reliable", "sensor_data")
+EFFECT_CHOICES = ("auto", "on", "off")
+# Images per second a 2-core machine serves in realtime mode (docs/bench-report.md), for the start-up log.
+EXPECTED_RATE_HZ = {"preview": 13.0, "fast": 1.0, "reference": 0.25}
+# Node parameters that set a scene value: name -> (scene section, key). Declared when the scene has the key.
+SCENE_VALUES = {"dynamic_range_db": ("acquisition", "dynamic_range_dB"), "gain_db": ("acquisition", "gain_dB")}
 
-SimulatorFactory = Callable[[Scene, "str | None"], object]
+SimulatorFactory = Callable[[Scene, str], object]
+
+_S, _D, _I, _B = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_DOUBLE,
+                  ParameterType.PARAMETER_INTEGER, ParameterType.PARAMETER_BOOL)
+_SA, _DA = ParameterType.PARAMETER_STRING_ARRAY, ParameterType.PARAMETER_DOUBLE_ARRAY
+
+
+def _descriptor(description: str, kind: int, *, read_only: bool = True, low=None, high=None) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=description, type=kind, read_only=read_only)
+    if kind == _D and low is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)]
+    if kind == _I and low is not None:
+        d.integer_range = [IntegerRange(from_value=int(low), to_value=int(high), step=1)]
+    return d
+
+
+# name -> (default, descriptor). Read-only ones shape what is built once (the subscription, the recording);
+# the others can be changed at runtime (`ros2 param set`), validated, applied from the next frame.
+PARAMETERS = {
+    "scene": ("", _descriptor("scene YAML file ('' = the packaged vessel_phantom.yaml); a change rebuilds "
+                              "the simulator", _S, read_only=False)),
+    "scene_overrides": ([], _descriptor("key.path=value overrides applied to the scene; a change rebuilds",
+                                        _SA, read_only=False)),
+    "simulator": ("deformus_ros.pipeline:Simulator", _descriptor(
+        "'module:callable' building the simulator as callable(scene, preset); replaceable for tests", _S)),
+    "preset": ("", _descriptor(f"imaging preset {PRESETS}; '' = preview in realtime mode, the scene's in replay",
+                               _S, read_only=False)),
+    "tracker_to_phantom": ([], _descriptor("tracker->phantom transform [tx ty tz qw qx qy qz] (metres, unit "
+                                           "quaternion); [] = the scene's", _DA, read_only=False)),
+    "tracker_frame": ("tracker", _descriptor("frame_id of poses to transform with tracker_to_phantom", _S)),
+    "phantom_frame": ("phantom", _descriptor("frame_id of poses already in the phantom frame; markers use it", _S)),
+    "image_frame": ("us_probe", _descriptor("frame_id of images and of the wrench (the probe frame)", _S)),
+    "mode": ("realtime", _descriptor("realtime: simulate the newest pose, drop (and count) the rest; "
+                                     "replay: every pose, in order", _S)),
+    "record": ("", _descriptor("MCAP file to record poses, images, wrench and diagnostics to ('' = off)", _S)),
+    "pose_topic": ("/probe/pose", _descriptor("geometry_msgs/PoseStamped input", _S)),
+    "image_topic": ("/us/bmode", _descriptor("sensor_msgs/Image (mono8) output", _S, read_only=False)),
+    "wrench_topic": ("/probe/wrench", _descriptor("geometry_msgs/WrenchStamped: tissue on probe, probe frame",
+                                                  _S, read_only=False)),
+    "diagnostics_topic": ("/diagnostics", _descriptor("diagnostic_msgs/DiagnosticArray output", _S,
+                                                      read_only=False)),
+    "marker_topic": ("/us/markers", _descriptor("visualization_msgs/MarkerArray: probe and deformed vessel", _S,
+                                                read_only=False)),
+    "pose_qos": ("auto", _descriptor(f"pose subscription QoS {POSE_QOS}; auto = sensor_data (best effort, "
+                                     "accepts any publisher) in realtime, reliable in replay", _S)),
+    "image_qos": ("reliable", _descriptor(f"image/marker/wrench publisher QoS {IMAGE_QOS}", _S)),
+    "pose_qos_depth": (1000, _descriptor("history depth of the pose subscription (a 1000-pose burst fits)", _I,
+                                         low=1, high=100000)),
+    "image_qos_depth": (10, _descriptor("history depth of the image, marker and wrench publishers", _I,
+                                        low=1, high=1000)),
+    "max_distance_m": (0.05, _descriptor("reject poses whose probe-face centre is farther than this from the "
+                                         "phantom box", _D, read_only=False, low=0.0, high=10.0)),
+    "diagnostics_period_s": (1.0, _descriptor("diagnostics and log-throttling period; also the recording's "
+                                              "flush period", _D, read_only=False, low=0.05, high=3600.0)),
+    "markers": (True, _descriptor("publish the probe and deformed-vessel markers", _B, read_only=False)),
+    "pipeline": (True, _descriptor("two stages: the next pose's mechanics overlaps this pose's imaging", _B)),
+}
+OUTPUT_TOPICS = {"image_topic": Image, "marker_topic": MarkerArray, "wrench_topic": WrenchStamped,
+                 "diagnostics_topic": DiagnosticArray}
+# Runtime parameters whose change needs a new simulator (built while the current one keeps serving).
+REBUILD = {"scene", "scene_overrides", "preset", *SCENE_VALUES, *(f"effects.{e}" for e in (
+    "deformation", "friction", "fov_expansion", "elevation", "attenuation", "compounding"))}
 
 
 def load_factory(spec: str) -> SimulatorFactory:
-    """'package.module:callable' -> the callable (called as factory(scene, preset) in the worker)."""
+    """'package.module:callable' -> the callable (called as factory(scene, preset) off the executor)."""
     module, _, attr = spec.partition(":")
     if not module or not attr:
         raise ValueError(f"parameter simulator: got {spec!r}, expected 'package.module:callable'")
@@ -59,479 +125,470 @@ def load_factory(spec: str) -> SimulatorFactory:
         raise ValueError(f"parameter simulator: {spec!r} cannot be loaded: {e}") from None
 
 
-class _Rejected(ValueError):
-    def __init__(self, reason: str, text: str):
-        super().__init__(text)
-        self.reason = reason
-
-
-@dataclass
-class _Job:
-    pose: Pose  # phantom frame
-    stamp: object  # builtin_interfaces/Time of the pose message
-    received_ns: int  # monotonic, for the latency
-
-
-def _descriptor(description: str, kind: int, *, low=None, high=None, step=None) -> ParameterDescriptor:
-    d = ParameterDescriptor(description=description, type=kind, read_only=True)
-    if kind == ParameterType.PARAMETER_DOUBLE and low is not None:
-        d.floating_point_range = [FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)]
-    if kind == ParameterType.PARAMETER_INTEGER and low is not None:
-        d.integer_range = [IntegerRange(from_value=int(low), to_value=int(high), step=int(step or 1))]
-    return d
-
-
-_S, _D, _I, _B = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_DOUBLE,
-                  ParameterType.PARAMETER_INTEGER, ParameterType.PARAMETER_BOOL)
-# name -> (default, descriptor). All read-only: they shape publishers, the simulator and the recording,
-# which are built once; restart the node to change them.
-PARAMETERS = {
-    "scene": ("", _descriptor("scene YAML file ('' = the packaged vessel_phantom.yaml)", _S)),
-    "scene_overrides": ([], _descriptor("key.path=value overrides applied to the scene",
-                                        ParameterType.PARAMETER_STRING_ARRAY)),
-    "simulator": ("deformus_ros.pipeline:Simulator", _descriptor(
-        "'module:callable' building the simulator as callable(scene, preset); replaceable for tests", _S)),
-    "preset": ("", _descriptor(f"imaging preset, one of {PRESETS} ('' = the scene's)", _S)),
-    "tracker_to_phantom": ([], _descriptor(
-        "tracker->phantom transform [tx ty tz qw qx qy qz] (metres, unit quaternion); [] = the scene's",
-        ParameterType.PARAMETER_DOUBLE_ARRAY)),
-    "tracker_frame": ("tracker", _descriptor("frame_id of incoming poses to transform with tracker_to_phantom", _S)),
-    "phantom_frame": ("phantom", _descriptor("frame_id of poses already in the phantom frame; markers use it", _S)),
-    "image_frame": ("us_probe", _descriptor("frame_id of published images", _S)),
-    "mode": ("realtime", _descriptor("realtime: simulate the newest pose, drop (and count) the rest; "
-                                     "replay: every pose, in order", _S)),
-    "record": ("", _descriptor("MCAP file to record poses, images and diagnostics to ('' = off)", _S)),
-    "pose_topic": ("/probe/pose", _descriptor("geometry_msgs/PoseStamped input", _S)),
-    "image_topic": ("/us/bmode", _descriptor("sensor_msgs/Image (mono8) output", _S)),
-    "diagnostics_topic": ("/diagnostics", _descriptor("diagnostic_msgs/DiagnosticArray output", _S)),
-    "marker_topic": ("/us/markers", _descriptor("visualization_msgs/MarkerArray: probe and deformed vessel", _S)),
-    "pose_qos": ("auto", _descriptor(f"pose subscription QoS {POSE_QOS}; auto = sensor_data (best effort, "
-                                     "accepts any publisher) in realtime, reliable in replay", _S)),
-    "image_qos": ("reliable", _descriptor(f"image/marker publisher QoS {IMAGE_QOS}", _S)),
-    "pose_qos_depth": (1000, _descriptor("history depth of the pose subscription (a 1000-pose burst fits)", _I,
-                                         low=1, high=100000)),
-    "image_qos_depth": (10, _descriptor("history depth of the image and marker publishers", _I, low=1, high=1000)),
-    "max_distance_m": (0.05, _descriptor("reject poses whose probe-face centre is farther than this from the "
-                                         "phantom box", _D, low=0.0, high=10.0)),
-    "diagnostics_period_s": (1.0, _descriptor("period of the diagnostics published between frames", _D,
-                                              low=0.05, high=3600.0)),
-    "markers": (True, _descriptor("publish the probe and deformed-vessel markers", _B)),
-    "pipeline": (True, _descriptor("overlap the next pose's mechanics with this pose's imaging (two threads): "
-                                   "more frames per second, a little more latency per frame", _B)),
-}
+def _check_choice(name, value, choices):
+    if value not in choices:
+        raise ValueError(f"parameter {name}: got {value!r}, expected one of {list(choices)}")
 
 
 class DeformusNode(Node):
-    """`simulator_factory(scene, preset)` builds the object whose `.simulate(pose) -> Frame` is called;
-    in-process tests pass a fake, otherwise the `simulator` parameter names it (`pipeline.Simulator`)."""
+    """`simulator_factory(scene, preset)` builds an object with `deform(pose)` and `render(deformation)`
+    (and optionally `prepare()`); in-process tests pass a fake, otherwise the `simulator` parameter names it."""
 
     def __init__(self, *, simulator_factory: SimulatorFactory | None = None, node_name: str = "deformus",
                  **node_kwargs):
         super().__init__(node_name, **node_kwargs)
-        p = {}
-        for name, (default, descriptor) in PARAMETERS.items():
-            # an empty list cannot carry its element type: declare those by type (value None until set)
-            declared = self.declare_parameter(name, Parameter.Type(descriptor.type) if default == [] else default,
-                                              descriptor)
-            p[name] = default if declared.value is None else declared.value
-        self._check_choice("mode", p["mode"], MODES)
-        self._check_choice("pose_qos", p["pose_qos"], POSE_QOS)
-        self._check_choice("image_qos", p["image_qos"], IMAGE_QOS)
+        p = {name: self._declare(name, default, descriptor) for name, (default, descriptor) in PARAMETERS.items()}
+        _check_choice("mode", p["mode"], MODES)
+        _check_choice("pose_qos", p["pose_qos"], POSE_QOS)
+        _check_choice("image_qos", p["image_qos"], IMAGE_QOS)
         if p["preset"]:
-            self._check_choice("preset", p["preset"], PRESETS)
-        self.mode, self.preset = p["mode"], p["preset"] or None
-        self.scene = load_scene(p["scene"] or default_scene_path(), [o for o in p["scene_overrides"] if o])
-        self._transform = self._tracker_transform(p["tracker_to_phantom"])
+            _check_choice("preset", p["preset"], PRESETS)
+        self.mode = p["mode"]
+        base = self._build_scene(p["scene"], p["scene_overrides"], {})
+        self._scene_values: dict[str, object] = {}  # scene-value parameters the user set
+        self._geometry_thread: int | None = None  # the thread writing image.* now
+        self._declare_scene_values(base)
+        self._check_unknown_overrides()
+        scene = self._build_scene(p["scene"], p["scene_overrides"], self._scene_values) if self._scene_values else base
         self._frames = {"tracker": p["tracker_frame"], "phantom": p["phantom_frame"], "image": p["image_frame"]}
-        self._max_distance_m = p["max_distance_m"]
+        transform = self._transform_parameter(p["tracker_to_phantom"])
+        self._acceptance = PoseAcceptance(scene, p["tracker_frame"], p["phantom_frame"], transform,
+                                          p["max_distance_m"])
+        self._accept_lock = threading.Lock()
         self._markers_on = p["markers"]
-        self._pipeline_on = p["pipeline"]
-        self._topics = {k: p[f"{k}_topic"] for k in ("pose", "image", "diagnostics", "marker")}
+        self._period_s = p["diagnostics_period_s"]
 
         depth = p["image_qos_depth"]
-        reliable = (p["pose_qos"] == "reliable") or (p["pose_qos"] == "auto" and self.mode == "replay")
-        pose_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=p["pose_qos_depth"],
-                              reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT)
-        out_qos = (QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE)
-                   if p["image_qos"] == "reliable" else
-                   QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                              reliability=qos_profile_sensor_data.reliability))
-        self._image_pub = self.create_publisher(Image, self._topics["image"], out_qos)
-        self._marker_pub = self.create_publisher(MarkerArray, self._topics["marker"], out_qos)
-        self._diag_pub = self.create_publisher(DiagnosticArray, self._topics["diagnostics"], 10)
+        reliable_in = p["pose_qos"] == "reliable" or (p["pose_qos"] == "auto" and self.mode == "replay")
+        self._out_reliable = p["image_qos"] == "reliable"
+        self._out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=(
+            ReliabilityPolicy.RELIABLE if self._out_reliable else ReliabilityPolicy.BEST_EFFORT))
+        self._pub_lock = threading.Lock()
+        self._topics = {name: p[name] for name in OUTPUT_TOPICS}
+        self._publishers_by_name = {name: self._make_publisher(name, p[name]) for name in OUTPUT_TOPICS}
 
-        self._lock = threading.Condition()
-        self._latest: _Job | None = None
-        self._queue: deque[_Job] = deque()
-        self._busy = False
-        self._handoff: tuple | None = None  # (job, deformation, start time) between the pipeline stages
-        self._imaging = False
-        self._imaging_worker: threading.Thread | None = None
-        self._stop = False
-        self._counts = Counter()  # received, accepted, dropped, rejected, published, failed
-        self._reasons = Counter()
-        self._last_problem = ""
-        self._last_stamp_ns: int | None = None
+        self._lock = threading.Lock()
+        self._problems: dict[str, str] = {}  # reason (or 'failed') -> latest message
+        self._logged: set[str] = set()  # reasons already logged this period
+        self._suppressed: dict[str, int] = {}  # reason -> rejections not logged this period
+        self._received = 0
+        self._record_errors = 0
         self._last_frame: dict[str, str] = {}
-        self._latencies = deque(maxlen=200)
-        self._state = "starting"
+        self._last_preparation = ""
         self._geometry: dict | None = None
+        self._parameter_changes = 0
+        self._period_counts: dict = {}
+        self._period_start = time.monotonic()
 
         self.recorder = None
         if p["record"]:
-            self.recorder = McapRecorder(p["record"], self._recording_metadata(p), qos={
-                self._topics["pose"]: qos_yaml("reliable", p["pose_qos_depth"]),
-                self._topics["image"]: qos_yaml("reliable" if p["image_qos"] == "reliable" else "best_effort", depth),
-                self._topics["marker"]: qos_yaml("reliable" if p["image_qos"] == "reliable" else "best_effort", depth),
-                self._topics["diagnostics"]: qos_yaml("reliable", 10)})
+            try:
+                self.recorder = McapRecorder(p["record"], recording_metadata(
+                    scene, self._preset_for(p["preset"], scene), self.mode, self._acceptance.tracker_to_phantom,
+                    *self._frames.values()), flush_interval_s=self._period_s)
+            except OSError as e:
+                raise ValueError(f"parameter record: cannot write {p['record']!r}: {e.strerror or e}") from None
+            self.recorder.set_qos(p["pose_topic"], qos_yaml("reliable", p["pose_qos_depth"]))
+            for name in ("image_topic", "marker_topic", "wrench_topic"):
+                self.recorder.set_qos(p[name], qos_yaml("reliable" if self._out_reliable else "best_effort", depth))
         self._factory = simulator_factory or load_factory(p["simulator"])
-        self._pose_sub = self.create_subscription(PoseStamped, self._topics["pose"], self._on_pose, pose_qos)
-        self._timer = self.create_timer(p["diagnostics_period_s"], self._on_timer)
-        self._worker = threading.Thread(target=self._run, name="deformus-simulation", daemon=True)
-        self._worker.start()
-        self.get_logger().info(f"scene {self.scene.source} ({self.scene.content_hash}), mode {self.mode}, "
-                               f"poses from {self._topics['pose']} in frame {self._frames['tracker']!r} or "
-                               f"{self._frames['phantom']!r}, images on {self._topics['image']}"
-                               + (f", recording to {p['record']}" if self.recorder else ""))
+        self._preset_parameter = p["preset"]
+        self._scheduler = FrameScheduler(Listener(self._on_frame, self._on_rejected, self._on_failed,
+                                                  self._on_ready), mode=self.mode, two_stage=p["pipeline"])
+        self._rebuild(scene, p["preset"])
+        pose_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=p["pose_qos_depth"], reliability=(
+            ReliabilityPolicy.RELIABLE if reliable_in else ReliabilityPolicy.BEST_EFFORT))
+        self._pose_topic = p["pose_topic"]
+        self._pose_sub = self.create_subscription(PoseStamped, p["pose_topic"], self._on_pose, pose_qos)
+        self._timer = self.create_timer(self._period_s, self._on_timer)
+        self._reload_service = self.create_service(Trigger, "~/reload_scene", self._on_reload)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        preset = self._preset_for(p["preset"], scene)
+        self.get_logger().info(
+            f"preset {preset}{' (realtime default)' if not p['preset'] and self.mode == 'realtime' else ''}, "
+            f"mode {self.mode}, scene {scene.name} ({scene.source}, {scene.content_hash}); expected "
+            f"{self._expected_rate(preset)}; poses from {p['pose_topic']} in frame {p['tracker_frame']!r} "
+            f"or {p['phantom_frame']!r}, images on {self._topics['image_topic']}, wrench on "
+            f"{self._topics['wrench_topic']}" + (f", recording to {p['record']}" if self.recorder else ""))
 
     # ----------------------------------------------------------------------------------------- set-up
-    def _check_choice(self, name, value, choices):
-        if value not in choices:
-            raise ValueError(f"parameter {name}: got {value!r}, expected one of {list(choices)}")
+    def _declare(self, name: str, default, descriptor: ParameterDescriptor):
+        descriptor = copy.deepcopy(descriptor)  # rclpy keeps (and fills in) the object it is given
+        if default == []:
+            # An empty list carries no element type, and a parameter declared by type alone has no value,
+            # which empties every GetParameters reply that names it (full dumps): give it a typed [].
+            value = self.declare_parameter(name, Parameter.Type(descriptor.type), descriptor).value
+            if value is None:
+                self.set_parameters([Parameter(name, Parameter.Type(descriptor.type), [])])
+                value = []
+            return list(value)
+        return self.declare_parameter(name, default, descriptor).value
 
-    def _tracker_transform(self, values) -> tuple[np.ndarray, np.ndarray]:
+    def _declare_scene_values(self, scene: Scene) -> None:
+        resolved = json.loads(scene.resolved)
+        for name, (section, key) in SCENE_VALUES.items():
+            if key in resolved.get(section, {}):
+                self._declare_scene_value(name, float(resolved[section][key]), _D,
+                                          f"{section}.{key} of the scene; a change rebuilds the simulator")
+        for effect, choice in scene.effects.items():
+            self._declare_scene_value(f"effects.{effect}", choice, _S,
+                                      f"effect {effect}: {'|'.join(EFFECT_CHOICES)} (overrides the scene's)")
+
+    def _declare_scene_value(self, name: str, scene_value, kind: int, description: str) -> None:
+        overridden = name in self._parameter_overrides
+        value = self.declare_parameter(name, scene_value, _descriptor(description, kind, read_only=False)).value
+        if overridden:
+            self._scene_values[name] = value
+
+    def _check_unknown_overrides(self) -> None:
+        """rclpy ignores an override of a parameter that is never declared: a typo would go unnoticed."""
+        declared = set(self._parameters)
+        unknown = sorted(n for n in self._parameter_overrides if n not in declared and not n.startswith("qos_overrides."))
+        if unknown:
+            hints = [f"{n!r}" + (f" (did you mean {close[0]!r}?)" if (close := difflib.get_close_matches(
+                n, declared, 1)) else "") for n in unknown]
+            raise ValueError(f"unknown parameter {', '.join(hints)}; parameters: {', '.join(sorted(declared))}")
+
+    @staticmethod
+    def _build_scene(path: str, overrides, scene_values: dict) -> Scene:
+        """The scene file with `scene_overrides`, then the scene-value parameters the user set."""
+        values = [f"{'.'.join(SCENE_VALUES[k])}={v}" if k in SCENE_VALUES else f"{k}={v}"
+                  for k, v in scene_values.items()]
+        return load_scene(path or default_scene_path(), [*(o for o in overrides if o), *values])
+
+    def _transform_parameter(self, values):
         if not len(values):
-            t = self.scene.tracker_to_phantom
-            return np.asarray(t.translation_m), np.asarray(t.rotation_wxyz)
-        v = np.asarray(values, dtype=float)
-        if v.shape != (7,) or not np.all(np.isfinite(v)):
-            raise ValueError(f"parameter tracker_to_phantom: got {list(values)}, expected 7 finite numbers "
-                             "[tx ty tz qw qx qy qz] (metres, unit quaternion)")
+            return None
         try:
-            pose_from_values(v[:3], v[3:], "parameter tracker_to_phantom")
+            return transform_from_values(values, "parameter tracker_to_phantom")
         except PoseError as e:
             raise ValueError(str(e)) from None
-        return v[:3], v[3:] / np.linalg.norm(v[3:])
 
-    def _recording_metadata(self, p: dict) -> dict:
-        return {"deformus_ros_version": __version__, "scene_file": self.scene.source,
-                "scene_name": self.scene.name, "scene_hash": self.scene.content_hash,
-                "scene_resolved_json": self.scene.resolved, "seed": self.scene.seed,
-                "preset": self.preset or self.scene.acquisition.preset, "mode": self.mode,
-                "tracker_to_phantom": " ".join(f"{x:.9g}" for x in np.concatenate(self._transform)),
-                "tracker_frame": self._frames["tracker"], "image_frame": self._frames["image"],
-                "started_unix_ns": time.time_ns()}
+    def _preset_for(self, parameter: str, scene: Scene) -> str:
+        return parameter or ("preview" if self.mode == "realtime" else scene.acquisition.preset)
+
+    def _expected_rate(self, preset: str) -> str:
+        if self.mode == "replay":
+            return f"every pose, about {1 / EXPECTED_RATE_HZ[preset]:.2g} s each ({preset}, 2 cores)"
+        return f"about {EXPECTED_RATE_HZ[preset]:g} images/s ({preset}, 2 cores), the newest pose each"
+
+    def _make_publisher(self, name: str, topic: str):
+        qos = 10 if name == "diagnostics_topic" else self._out_qos
+        return self.create_publisher(OUTPUT_TOPICS[name], topic, qos)
+
+    def _rebuild(self, scene: Scene, preset_parameter: str) -> None:
+        preset = self._preset_for(preset_parameter, scene)
+        factory = self._factory
+        self._scheduler.replace_simulator(lambda: factory(scene, preset), {"scene": scene, "preset": preset})
+
+    # ----------------------------------------------------------------------------------------- parameters
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        """Validate every change first; apply them only if all are valid."""
+        values = {p.name: p.value for p in params}
+        if self._geometry_thread == threading.get_ident():
+            return SetParametersResult(successful=True)
+        if any(name.startswith("image.") for name in values):
+            return SetParametersResult(successful=False, reason="image.* describe the published images: read-only")
+        try:
+            if "preset" in values and values["preset"]:
+                _check_choice("preset", values["preset"], PRESETS)
+            for name, value in values.items():
+                if name.startswith("effects."):
+                    _check_choice(name, value, EFFECT_CHOICES)
+                if name in OUTPUT_TOPICS and not value.startswith("/"):
+                    raise ValueError(f"parameter {name}: got {value!r}, expected an absolute topic name")
+            transform = (self._transform_parameter(values["tracker_to_phantom"])
+                         if "tracker_to_phantom" in values else self._acceptance.transform)
+            scene = None
+            if REBUILD & set(values):
+                scene = self._build_scene(values.get("scene", self.get_parameter("scene").value),
+                                          values.get("scene_overrides", self.get_parameter("scene_overrides").value),
+                                          {**self._scene_values, **{k: v for k, v in values.items()
+                                                                    if k in SCENE_VALUES or k.startswith("effects.")}})
+        except (ValueError, SceneError) as e:
+            return SetParametersResult(successful=False, reason=str(e))
+        for name, value in values.items():
+            if name in SCENE_VALUES or name.startswith("effects."):
+                self._scene_values[name] = value
+            elif name in OUTPUT_TOPICS:
+                self._rename_topic(name, value)
+            elif name == "markers":
+                self._markers_on = value
+            elif name == "diagnostics_period_s":
+                self._period_s = value
+                self._timer.cancel()
+                self.destroy_timer(self._timer)
+                self._timer = self.create_timer(value, self._on_timer)
+        with self._accept_lock:
+            self._acceptance.transform = transform
+            if "max_distance_m" in values:
+                self._acceptance.max_distance_m = values["max_distance_m"]
+        if scene is not None:
+            self._preset_parameter = values.get("preset", self._preset_parameter)
+            self._rebuild(scene, self._preset_parameter)
+        self._note_parameter_change(values)
+        return SetParametersResult(successful=True)
+
+    def _rename_topic(self, name: str, topic: str) -> None:
+        new = self._make_publisher(name, topic)
+        with self._pub_lock:
+            old, self._publishers_by_name[name] = self._publishers_by_name[name], new
+            self._topics[name] = topic
+        if self.recorder is not None and name != "diagnostics_topic":
+            self.recorder.set_qos(topic, qos_yaml("reliable" if self._out_reliable else "best_effort",
+                                                  self._out_qos.depth))
+        self.destroy_publisher(old)
+
+    def _note_parameter_change(self, values: dict) -> None:
+        text = ", ".join(f"{k}={v!r}" for k, v in values.items())
+        self._parameter_changes += 1
+        self._problems["parameters"] = text
+        self.get_logger().info(f"parameters changed: {text} (from the next frame)")
+        if self.recorder is not None:
+            self.recorder.add_metadata(f"parameter_change.{self._parameter_changes}", {
+                "unix_ns": time.time_ns(), **{k: json.dumps(list(v) if isinstance(v, (list, tuple)) else v)
+                                              for k, v in values.items()}})
+
+    def _on_reload(self, request, response):
+        """Re-read the scene file (and the overrides); the current simulator serves until the new one is ready."""
+        try:
+            scene = self._build_scene(self.get_parameter("scene").value, self.get_parameter("scene_overrides").value,
+                                      self._scene_values)
+        except SceneError as e:
+            response.success, response.message = False, str(e)
+            self.get_logger().error(f"scene reload refused: {e}")
+            return response
+        self._rebuild(scene, self._preset_parameter)
+        response.success = True
+        response.message = (f"rebuilding for scene {scene.name} ({scene.content_hash}); the current simulator "
+                            "serves until it is ready")
+        self.get_logger().info(response.message)
+        return response
 
     # ----------------------------------------------------------------------------------------- input
     def _on_pose(self, msg: PoseStamped) -> None:
         received = time.monotonic_ns()
-        self._counts["received"] += 1
+        self._received += 1
         if self.recorder is not None:
-            self._record(self._topics["pose"], msg)
-        try:
-            job = _Job(self._validate(msg), msg.header.stamp, received)
-        except _Rejected as e:
-            self._reject(e.reason, str(e))
-            return
-        with self._lock:
-            self._counts["accepted"] += 1
-            if self.mode == "realtime":
-                if self._latest is not None:
-                    self._counts["dropped"] += 1
-                self._latest = job
-            else:
-                self._queue.append(job)
-            self._lock.notify_all()
-
-    def _validate(self, msg: PoseStamped) -> Pose:
-        """Pose in the phantom frame, or _Rejected with a message naming the field and the value."""
-        frame_id = msg.header.frame_id
-        if frame_id not in (self._frames["tracker"], self._frames["phantom"]):
-            raise _Rejected("frame_id", f"header.frame_id: got {frame_id!r}, expected "
-                                        f"{self._frames['tracker']!r} or {self._frames['phantom']!r}")
-        stamp = stamp_to_ns(msg.header.stamp)
-        if self._last_stamp_ns is not None and stamp < self._last_stamp_ns:
-            raise _Rejected("stamp_backwards", f"header.stamp: got {stamp * 1e-9:.9f} s, earlier than the "
-                                               f"previous pose's {self._last_stamp_ns * 1e-9:.9f} s")
+            self._record(self._pose_topic, msg)
         p, q = msg.pose.position, msg.pose.orientation
+        stamp = stamp_to_ns(msg.header.stamp)
         try:
-            with np.errstate(all="ignore"):  # an overflowing norm (|q| ~ 1e308) is rejected all the same
-                pose = pose_from_values((p.x, p.y, p.z), (q.w, q.x, q.y, q.z), "pose")
-        except PoseError as e:
-            raise _Rejected("position" if "position" in str(e).split(":")[0] else "orientation", str(e)) from None
-        if frame_id == self._frames["tracker"]:
-            pose = apply_transform(*self._transform, pose)
-        try:
-            check_pose_near_phantom(self.scene, pose, self._max_distance_m)
-        except PoseError as e:
-            raise _Rejected("outside_phantom", f"{e} (parameter max_distance_m)") from None
-        self._last_stamp_ns = stamp
-        return pose
+            with self._accept_lock:
+                pose = self._acceptance.accept(stamp, msg.header.frame_id, (p.x, p.y, p.z), (q.w, q.x, q.y, q.z))
+        except PoseRejected as e:
+            self._scheduler.count_rejection(e.reason)
+            self._on_rejected(e.reason, str(e))
+            return
+        self._scheduler.submit(Job(pose, stamp, received, msg.header.stamp))
 
-    def _reject(self, reason: str, text: str) -> None:
+    def _on_rejected(self, reason: str, text: str) -> None:
+        """One log line per reason per period; the rest are counted and summarised at the period's end."""
         with self._lock:
-            self._counts["rejected"] += 1
-            self._reasons[reason] += 1
-            self._last_problem = f"{reason}: {text}"
-        self.get_logger().warning(f"pose rejected ({reason}): {text}")
+            self._problems[reason] = text
+            first = reason not in self._logged
+            if first:
+                self._logged.add(reason)
+            else:
+                self._suppressed[reason] = self._suppressed.get(reason, 0) + 1
+        if first:
+            self.get_logger().warning(f"pose rejected ({reason}): {text}")
+
+    def _on_failed(self, message: str, trace: str) -> None:
+        with self._lock:
+            self._problems["failed"] = message
+            first = "failed" not in self._logged
+            self._logged.add("failed")
+            if not first:
+                self._suppressed["failed"] = self._suppressed.get("failed", 0) + 1
+        if first:
+            self.get_logger().error(f"{message}\n{trace}")
+
+    def _on_ready(self, settings: dict, seconds: dict) -> None:
+        scene = settings["scene"]
+        with self._accept_lock:
+            self._acceptance.scene = scene
+        prepared = ", ".join(f"{k} {v:.2f} s" for k, v in seconds.items())
+        self.get_logger().info(f"simulator ready: preset {settings['preset']}, scene {scene.name} "
+                               f"({scene.content_hash})" + (f"; prepared: {prepared}" if prepared else ""))
 
     def _record(self, topic: str, msg) -> None:
         try:
             self.recorder.write(topic, msg, self.get_clock().now().nanoseconds)
-        except Exception as e:  # a full disk must not stop the simulation; say so once per kind
-            self._counts["record_errors"] += 1
-            self.get_logger().error(f"recording {topic} to {self.recorder.path} failed: {e}",
-                                    throttle_duration_sec=5.0)
+        except Exception as e:  # a full disk must not stop the simulation
+            self._problems["record"] = f"recording {topic} to {self.recorder.path} failed: {e}"
+            self._record_errors += 1
+            self.get_logger().error(self._problems["record"], throttle_duration_sec=5.0)
 
-    # ----------------------------------------------------------------------------------------- worker
-    def _run(self) -> None:
-        try:
-            simulator = self._factory(self.scene, self.preset)
-            prepare = getattr(simulator, "prepare", None)
-            if prepare is not None:  # JIT and FEM precompute now, so that no frame pays for them
-                self.get_logger().info(f"simulator prepared: {prepare()}")
-        except Exception as e:
-            self._state = "failed"
-            self._last_problem = f"simulator could not be built: {e}"
-            self.get_logger().error(f"{self._last_problem}\n{traceback.format_exc()}")
-            return
-        self._state = "running"
-        self.get_logger().info("simulator ready")
-        # A simulator that splits a frame into mechanics (deform) and imaging (render) runs as a two-stage
-        # pipeline: the next pose's contact solve overlaps this pose's image, on the machine's second core.
-        pipelined = (self._pipeline_on and callable(getattr(simulator, "deform", None))
-                     and callable(getattr(simulator, "render", None)))
-        if pipelined:
-            self._imaging_worker = threading.Thread(target=self._run_imaging, args=(simulator,),
-                                                    name="deformus-imaging", daemon=True)
-            self._imaging_worker.start()
-        while True:
-            with self._lock:
-                # Take the next pose only once imaging has taken the last deformation: a deformation never
-                # waits behind another, so realtime frames stay as fresh as the two stages allow.
-                while not self._stop and (self._handoff is not None or (self._latest is None and not self._queue)):
-                    self._lock.wait()
-                if self._stop:
-                    return
-                if self._latest is not None:
-                    job, self._latest = self._latest, None
-                else:
-                    job = self._queue.popleft()
-                self._busy = True
-            try:
-                if pipelined:
-                    started = time.perf_counter()
-                    deformation = self._guarded(lambda: simulator.deform(job.pose))
-                    if deformation is not None:
-                        with self._lock:  # one frame waits for imaging at most: realtime stays fresh
-                            while self._handoff is not None:
-                                self._lock.wait()
-                            self._handoff = (job, deformation, started)
-                            self._lock.notify_all()
-                else:
-                    started = time.perf_counter()
-                    frame = self._guarded(lambda: simulator.simulate(job.pose))
-                    if frame is not None:
-                        self._publish_frame(frame, job, started)
-            finally:
-                with self._lock:
-                    self._busy = False
-
-    def _run_imaging(self, simulator) -> None:
-        """Second pipeline stage: image each deformation handed over, in order, then publish it."""
-        while True:
-            with self._lock:
-                while self._handoff is None and not self._stop:
-                    self._lock.wait()
-                if self._handoff is None:
-                    return
-                (job, deformation, started), self._handoff = self._handoff, None
-                self._imaging = True
-                self._lock.notify_all()
-            try:
-                frame = self._guarded(lambda: simulator.render(deformation))
-                if frame is not None:
-                    self._publish_frame(frame, job, started)
-            finally:
-                with self._lock:
-                    self._imaging = False
-
-    def _guarded(self, compute):
-        """Run one simulation step; a pose it cannot simulate is rejected, any other error counted as a
-        failed frame. Returns None then. An envelope with NaN/Inf pixels is never published."""
-        try:
-            result = compute()
-            envelope = getattr(result, "envelope", None)
-            if envelope is not None and not np.all(np.isfinite(envelope)):
-                raise FloatingPointError("the simulated envelope has NaN/Inf pixels")
-            return result
-        except PoseError as e:
-            self._reject("simulator", str(e))
-        except Exception as e:
-            with self._lock:
-                self._counts["failed"] += 1
-                self._last_problem = f"simulation failed: {type(e).__name__}: {e}"
-            self.get_logger().error(f"{self._last_problem}\n{traceback.format_exc()}")
-        return None
-
-    def _publish_frame(self, frame, job: _Job, started: float) -> None:
-        compute_s = time.perf_counter() - started
-        if self._geometry is None:
-            self._declare_geometry(frame)
-        image = image_message(frame, job.stamp, self._frames["image"])
-        markers = self._markers(frame, job) if self._markers_on else None
-        if self.recorder is not None:
-            self._record(self._topics["image"], image)  # before publishing: what anyone received is on disk
+    # ----------------------------------------------------------------------------------------- output
+    def _on_frame(self, job: Job, frame, compute_s: float, settings: dict) -> None:
+        """Called on a scheduler thread for every frame that passed its checks."""
+        geometry = image_geometry(frame)
+        if geometry != self._geometry:
+            self._declare_geometry(geometry)
+        image = image_message(frame, job.context, self._frames["image"])
+        wrench = wrench_message(frame, job.context, self._frames["image"])
+        markers = frame_markers(settings["scene"], frame, job.context, self._frames["phantom"]) \
+            if self._markers_on else None
+        with self._pub_lock:
+            topics, pubs = dict(self._topics), dict(self._publishers_by_name)
+        if self.recorder is not None:  # before publishing: what anyone received is on disk
+            self._record(topics["image_topic"], image)
+            self._record(topics["wrench_topic"], wrench)
             if markers is not None:
-                self._record(self._topics["marker"], markers)
-        try:
-            self._image_pub.publish(image)
-            if markers is not None:
-                self._marker_pub.publish(markers)
-        except Exception as e:  # the context went away under us (shutdown)
-            self.get_logger().warning(f"publishing failed: {e}")
-            return
-        latency_s = (time.monotonic_ns() - job.received_ns) * 1e-9
+                self._record(topics["marker_topic"], markers)
+        self._publish(pubs["image_topic"], image)
+        self._publish(pubs["wrench_topic"], wrench)
+        if markers is not None:
+            self._publish(pubs["marker_topic"], markers)
+        preparation = {k: v for k, v in frame.stage_seconds.items() if k in PREPARATION_STAGES}
+        values = self._frame_values(frame, compute_s, job, settings)
         with self._lock:
-            self._counts["published"] += 1
-            self._latencies.append(latency_s)
-            self._last_frame = self._frame_values(frame, compute_s, latency_s)
-        self._publish_diagnostics()
+            self._last_frame = values
+            if preparation:
+                self._last_preparation = ", ".join(f"{k} {v:.2f} s" for k, v in preparation.items())
+        if preparation:
+            self.get_logger().info(f"the frame at stamp {job.stamp_ns * 1e-9:.3f} s prepared the mechanics "
+                                   f"first ({self._last_preparation})")
 
-    def _declare_geometry(self, frame) -> None:
+    def _declare_geometry(self, geometry: dict) -> None:
         """Pixel grid as read-only parameters `image.*` (declared before the first image goes out)."""
-        x, z = np.asarray(frame.x_m, dtype=float), np.asarray(frame.z_m, dtype=float)
-        dx = float((x[-1] - x[0]) / (len(x) - 1)) if len(x) > 1 else 0.0
-        dz = float((z[-1] - z[0]) / (len(z) - 1)) if len(z) > 1 else 0.0
-        self._geometry = {"image.width": len(x), "image.height": len(z),
-                          "image.pixel_spacing_m": [dx, dz], "image.origin_m": [float(x[0]), float(z[0])]}
         doc = {"image.width": "columns (lateral, probe x)", "image.height": "rows (depth, probe z)",
                "image.pixel_spacing_m": "[lateral, depth] distance between pixel centres, metres",
                "image.origin_m": f"[x, z] of the centre of pixel (row 0, column 0) in {self._frames['image']}, "
                                  "metres; x grows with the column, z (depth) with the row"}
-        for name, value in self._geometry.items():
-            kind = ParameterType.PARAMETER_INTEGER if isinstance(value, int) else ParameterType.PARAMETER_DOUBLE_ARRAY
-            self.declare_parameter(name, value, ParameterDescriptor(description=doc[name], type=kind, read_only=True))
+        self._geometry_thread = threading.get_ident()  # written only here; requests from outside are refused
+        try:
+            for name, value in geometry.items():
+                if self.has_parameter(name):  # a reloaded scene with another crop or pixel size
+                    self.set_parameters([Parameter(name, value=value)])
+                else:
+                    kind = _I if isinstance(value, int) else _DA
+                    self.declare_parameter(name, value, ParameterDescriptor(description=doc[name], type=kind))
+        finally:
+            self._geometry_thread = None
+        self._geometry = geometry
         if self.recorder is not None:
-            self.recorder.add_metadata("image_geometry", {**self._geometry, "frame_id": self._frames["image"]})
+            self.recorder.add_metadata("image_geometry", {**geometry, "frame_id": self._frames["image"]})
 
-    def _frame_values(self, frame, compute_s: float, latency_s: float) -> dict[str, str]:
+    def _frame_values(self, frame, compute_s: float, job: Job, settings: dict) -> dict[str, str]:
+        force, torque = probe_wrench(frame)
+        scene = settings["scene"]
+        values = {**frame_diagnostics(frame), "compute_s": f"{compute_s:.6f}",
+                  "latency_s": f"{(time.monotonic_ns() - job.received_ns) * 1e-9:.6f}",
+                  "frame_stamp_s": f"{job.stamp_ns * 1e-9:.9f}",
+                  "wrench.force_n": " ".join(f"{v:.6g}" for v in force),
+                  "wrench.torque_n_m": " ".join(f"{v:.6g}" for v in torque),
+                  "frame.preset": settings["preset"], "frame.scene": f"{scene.name} ({scene.content_hash})",
+                  "frame.dynamic_range_db": f"{scene.acquisition.dynamic_range_db:g}"}
         effects = getattr(frame, "effects", None)
-        extra = {"compute_s": f"{compute_s:.6f}", "latency_s": f"{latency_s:.6f}"}
         if effects is not None:
-            extra["effects"] = ",".join(k for k, v in vars(effects).items() if v)
-        return {**frame_diagnostics(frame), **extra}
-
-    # ----------------------------------------------------------------------------------------- output
-    def _markers(self, frame, job: _Job) -> MarkerArray:
-        header_frame, stamp = self._frames["phantom"], job.stamp
-        probe = self.scene.probe
-        pose = job.pose
-        body = Marker(ns="deformus/probe", id=0, type=Marker.CUBE, action=Marker.ADD)
-        centre = pose.position_m - pose.beam_direction * probe.body_height_m / 2  # body rises against the beam
-        body.pose.position = Point(x=float(centre[0]), y=float(centre[1]), z=float(centre[2]))
-        w, qx, qy, qz = quaternion_from_rotation(pose.rotation)
-        body.pose.orientation.w, body.pose.orientation.x = float(w), float(qx)
-        body.pose.orientation.y, body.pose.orientation.z = float(qy), float(qz)
-        body.scale.x, body.scale.y, body.scale.z = probe.face_length_m, probe.face_width_m, probe.body_height_m
-        body.color.r, body.color.g, body.color.b, body.color.a = 0.7, 0.7, 0.75, 0.6
-        out = [body]
-        displacement_at = getattr(frame, "displacement_at", None)
-        for i, inc in enumerate(self.scene.inclusions):
-            if inc.kind not in ("cylinder", "hollow_cylinder"):
-                continue
-            for j, radius in enumerate([inc.outer_radius_m] + ([inc.inner_radius_m] if inc.inner_radius_m else [])):
-                points = self._vessel_rings(inc, radius, pose.position_m)
-                if displacement_at is not None:
-                    points = points + np.asarray(displacement_at(points), dtype=float)
-                ring = Marker(ns=f"deformus/{inc.name}", id=j, type=Marker.LINE_LIST, action=Marker.ADD)
-                ring.pose.orientation.w = 1.0
-                ring.scale.x = 2e-4
-                wall, lumen = (0.9, 0.2, 0.2, 1.0), (0.3, 0.3, 1.0, 1.0)
-                ring.color.r, ring.color.g, ring.color.b, ring.color.a = wall if j == 0 else lumen
-                ring.points = [Point(x=float(a), y=float(b), z=float(c)) for a, b, c in points]
-                out.append(ring)
-        for m in out:
-            m.header.frame_id, m.header.stamp = header_frame, stamp
-        return MarkerArray(markers=out)
-
-    def _vessel_rings(self, inc, radius: float, near_m: np.ndarray, n_rings: int = 5, n_points: int = 36) -> np.ndarray:
-        """Segment end points (pairs) of rings round a cylinder's axis, around the point nearest the probe."""
-        a, c = np.asarray(inc.axis), np.asarray(inc.center_m)
-        half = min(inc.length_m / 2, float(np.max(self.scene.box.upper_m - self.scene.box.lower_m)))
-        s0 = float(np.clip((near_m - c) @ a, -half, half))
-        along = np.clip(s0 + np.linspace(-0.01, 0.01, n_rings), -half, half)
-        u = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
-        u /= np.linalg.norm(u)
-        v = np.cross(a, u)
-        theta = np.linspace(0.0, 2 * math.pi, n_points + 1)
-        circle = radius * (np.cos(theta)[:, None] * u + np.sin(theta)[:, None] * v)
-        rings = c + along[:, None, None] * a + circle[None]  # (rings, points + 1, 3)
-        return np.concatenate([np.stack([r[:-1], r[1:]], axis=1).reshape(-1, 3) for r in rings])
+            values["effects"] = ",".join(k for k, v in vars(effects).items() if v)
+        return values
 
     def _on_timer(self) -> None:
-        self._publish_diagnostics()
+        msg = self.diagnostics()
+        self._publish_diagnostics(msg)
+        with self._lock:
+            suppressed, self._suppressed = self._suppressed, {}
+            self._logged = set()
+            problems = dict(self._problems)
+        for reason, n in sorted(suppressed.items()):
+            log = self.get_logger().error if reason == "failed" else self.get_logger().warning
+            log(f"{n} more {'frames failed' if reason == 'failed' else f'poses rejected ({reason})'} in the last "
+                f"{self._period_s:g} s; latest: {problems.get(reason, '')}")
+        self._period_counts = self._scheduler.snapshot()["counts"]
+        self._period_start = time.monotonic()
         if self.recorder is not None:
-            self.recorder.flush()  # bounds what a SIGKILL can lose to one timer period
+            self.recorder.flush()  # bounds what a SIGKILL can lose to one period
 
     def diagnostics(self) -> DiagnosticArray:
+        """The status now: levels and message from the current period, counts since the start."""
+        snap = self._scheduler.snapshot()
+        counts = snap["counts"]
         with self._lock:
-            counts, reasons = dict(self._counts), dict(self._reasons)
-            frame_values, problem = dict(self._last_frame), self._last_problem
-            latencies = np.asarray(self._latencies)
-            queued = len(self._queue) + (self._latest is not None)
-            busy = self._busy or self._imaging or self._handoff is not None
-        received = counts.get("received", 0)
-        values = {"state": self._state, "mode": self.mode, "preset": self.preset or self.scene.acquisition.preset,
-                  "busy": str(busy).lower(), "queued": str(queued)}
-        for key in ("received", "accepted", "dropped"):
+            frame_values, problems, preparation = dict(self._last_frame), dict(self._problems), self._last_preparation
+        elapsed = max(time.monotonic() - self._period_start, 1e-3)
+        status = period_status(snap["state"], counts, self._period_counts, elapsed, self.mode, problems,
+                               building=snap["building"], mechanics_busy_s=snap["mechanics_busy_s"])
+        serving = self._scheduler.settings
+        scene = serving.get("scene", self._acceptance.scene)
+        period = {k: counts.get(k, 0) - self._period_counts.get(k, 0) for k in ("published", "accepted", "dropped")}
+        values = {"state": snap["state"], "mode": self.mode,
+                  "preset": serving.get("preset", self._preset_for(self._preset_parameter, scene)),
+                  "scene": f"{scene.name} ({scene.content_hash})", "building": str(snap["building"]).lower(),
+                  "queued": str(snap["queued"]), "poses_received": str(self._received)}
+        for key in ("accepted", "dropped"):
             values[f"poses_{key}"] = str(counts.get(key, 0))
         for key in ("published", "failed"):
             values[f"frames_{key}"] = str(counts.get(key, 0))
-        values["record_errors"] = str(counts.get("record_errors", 0))
-        values["drop_rate"] = f"{counts.get('dropped', 0) / received:.4f}" if received else "0"
-        for reason, n in sorted(reasons.items()):
-            values[f"rejected.{reason}"] = str(n)
+        values["record_errors"] = str(self._record_errors)
+        values["image_rate_hz"] = f"{period['published'] / elapsed:.3f}"
+        values["drop_rate"] = f"{period['dropped'] / period['accepted']:.4f}" if period["accepted"] else "0"
+        values["drop_rate_total"] = (f"{counts.get('dropped', 0) / counts['accepted']:.4f}"
+                                     if counts.get("accepted") else "0")
+        for key, n in sorted(counts.items()):
+            if key.startswith("rejected."):
+                values[key] = str(n)
+        latencies = np.asarray(snap["latencies_s"])
         if len(latencies):
             values["latency_p50_s"] = f"{np.percentile(latencies, 50):.6f}"
             values["latency_p95_s"] = f"{np.percentile(latencies, 95):.6f}"
+        if snap["mechanics_busy_s"] is not None:
+            values["mechanics_busy_s"] = f"{snap['mechanics_busy_s']:.3f}"
+        if preparation:
+            values["last_preparation"] = preparation
+        values["parameter_changes"] = str(self._parameter_changes)
+        if "parameters" in problems:
+            values["last_parameter_change"] = problems["parameters"]
         values.update(frame_values)
         if self._geometry is not None:
-            for name, value in self._geometry.items():
-                values[name] = " ".join(f"{v:.9g}" for v in value) if isinstance(value, list) else str(value)
-        if self._state == "failed" or counts.get("failed"):
-            level = DiagnosticStatus.ERROR
-        elif self._state != "running" or counts.get("rejected") or counts.get("dropped"):
-            level = DiagnosticStatus.WARN
-        else:
-            level = DiagnosticStatus.OK
-        if self._state == "starting" and not problem:
-            problem = "building the simulator"
-        return diagnostics_message(self.get_clock().now().to_msg(), None, rejected=counts.get("rejected", 0),
-                                   error=problem, values=values, level=level,
-                                   name=f"{self.get_name()}: ultrasound simulation")
+            values.update(geometry_values(self._geometry))
+        level = {"OK": DiagnosticStatus.OK, "WARN": DiagnosticStatus.WARN, "ERROR": DiagnosticStatus.ERROR}
+        msg = diagnostics_message(self.get_clock().now().to_msg(), None, rejected=counts.get("rejected", 0),
+                                  values=values, level=level[status.level],
+                                  name=f"{self.get_name()}: ultrasound simulation")
+        msg.status[0].message = status.message
+        return msg
 
-    def _publish_diagnostics(self) -> None:
-        msg = self.diagnostics()
+    def _publish_diagnostics(self, msg: DiagnosticArray) -> None:
+        with self._pub_lock:
+            topic, pub = self._topics["diagnostics_topic"], self._publishers_by_name["diagnostics_topic"]
         if self.recorder is not None:
-            self._record(self._topics["diagnostics"], msg)
+            self._record(topic, msg)
+        self._publish(pub, msg)
+
+    def _publish(self, publisher, msg) -> None:
         try:
-            self._diag_pub.publish(msg)
-        except Exception as e:
-            self.get_logger().warning(f"publishing diagnostics failed: {e}")
+            publisher.publish(msg)
+        except Exception:
+            if self.context.ok():
+                raise
+            # after shutdown (SIGINT/SIGTERM) the frame in flight is recorded, but cannot be published
+
+    @property
+    def state(self) -> str:
+        """starting | running | failed"""
+        return self._scheduler.state
+
+    def wait_idle(self, timeout_s: float = 30.0) -> bool:
+        """True once every accepted pose has been simulated or refused (nothing queued or in flight)."""
+        return self._scheduler.wait_idle(timeout_s)
 
     # ----------------------------------------------------------------------------------------- shutdown
+    def summary(self) -> str:
+        counts = self._scheduler.snapshot()["counts"]
+        rejected = ", ".join(f"{k.split('.', 1)[1]} {n}" for k, n in sorted(counts.items()) if k.startswith("rejected."))
+        return (f"{self._received} poses received, {counts.get('published', 0)} frames published, "
+                f"{counts.get('dropped', 0)} dropped, {counts.get('rejected', 0)} rejected"
+                + (f" ({rejected})" if rejected else "") + f", {counts.get('failed', 0)} failed")
+
     def close(self, timeout_s: float = 30.0) -> None:
-        """Stop the worker (it finishes the frame in flight), then close the recording. Idempotent."""
-        with self._lock:
-            self._stop = True
-            self._lock.notify_all()
-        for worker in (self._worker, self._imaging_worker):  # mechanics first: it hands its last frame over
-            if worker is not None and worker.is_alive() and threading.current_thread() is not worker:
-                worker.join(timeout_s)
-                if worker.is_alive():
-                    self.get_logger().warning(f"the frame in flight did not finish within {timeout_s:g} s")
-        if self.recorder is not None:
+        """Stop the scheduler (the frame in flight is finished and published), then close the recording."""
+        for name in self._scheduler.close(timeout_s):
+            self.get_logger().warning(f"{name}: the frame in flight did not finish within {timeout_s:g} s")
+        if self.recorder is not None and not self.recorder.closed:
+            self._publish_diagnostics(self.diagnostics())
             self.recorder.close()
 
     def destroy_node(self):
@@ -539,30 +596,30 @@ class DeformusNode(Node):
         return super().destroy_node()
 
 
-# --------------------------------------------------------------------------------------------- entry points
-def _node_arguments(argv: list[str]) -> tuple[argparse.Namespace, list[Parameter]]:
+# --------------------------------------------------------------------------------------------- entry point
+def _node_arguments(argv: list[str]) -> list[Parameter]:
     parser = argparse.ArgumentParser(
-        prog="deformus_node", description="Ultrasound simulation node: /probe/pose in, /us/bmode out. "
-        "Every parameter can also be set with --ros-args -p name:=value.")
+        prog="deformus_node", description="Ultrasound simulation node: /probe/pose in, /us/bmode and "
+        "/probe/wrench out. Every parameter can also be set with --ros-args -p name:=value.")
     parser.add_argument("--scene", help="scene YAML file")
     parser.add_argument("--preset", choices=PRESETS)
     parser.add_argument("--mode", choices=MODES)
-    parser.add_argument("--record", metavar="OUT.mcap", help="record poses, images and diagnostics")
+    parser.add_argument("--record", metavar="OUT.mcap", help="record poses, images, wrench and diagnostics")
     args = parser.parse_args(argv)
-    overrides = [Parameter(name, value=getattr(args, name)) for name in ("scene", "preset", "mode", "record")
-                 if getattr(args, name) is not None]
-    return args, overrides
+    return [Parameter(name, value=getattr(args, name)) for name in ("scene", "preset", "mode", "record")
+            if getattr(args, name) is not None]
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`deformus_node [--scene S] [--preset P] [--mode M] [--record F] [--ros-args ...]`."""
+    """`deformus_node [--scene S] [--preset P] [--mode M] [--record F] [--ros-args ...]`. Exit status 0 after
+    SIGINT/SIGTERM (with a summary), 2 for a bad parameter, scene file or record path."""
     argv = sys.argv[1:] if argv is None else list(argv)
     rclpy.init(args=["deformus_node", *argv])  # installs SIGINT/SIGTERM handlers that shut the context down
     try:
-        _, overrides = _node_arguments(rclpy.utilities.remove_ros_args(["deformus_node", *argv])[1:])
+        overrides = _node_arguments(rclpy.utilities.remove_ros_args(["deformus_node", *argv])[1:])
         try:
             node = DeformusNode(parameter_overrides=overrides)
-        except (ValueError, SceneError, OSError, ParameterException) as e:  # bad parameter, scene, record path
+        except (ValueError, SceneError, OSError, ParameterException) as e:
             print(f"deformus_node: error: {e}", file=sys.stderr)
             return 2
         executor = SingleThreadedExecutor()
@@ -572,85 +629,12 @@ def main(argv: list[str] | None = None) -> int:
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:
-            node.get_logger().info("shutting down")
             executor.remove_node(node)
             node.destroy_node()
+            node.get_logger().info(f"stopped: {node.summary()}")
         return 0
     finally:
         rclpy.try_shutdown()
-
-
-def replay_main(argv: list[str] | None = None) -> int:
-    """`deformus replay BAG.mcap [--rate R]`: publish recorded poses with their original timing."""
-    from deformus_ros.recording import RecordingError, read_recording
-    argv = sys.argv[1:] if argv is None else list(argv)
-    parser = argparse.ArgumentParser(prog="deformus replay", description="Publish the poses of a recording "
-                                     "on /probe/pose with their original timing (log times), for the live node.")
-    parser.add_argument("bag", help="MCAP recording (deformus or any rosbag2 MCAP with PoseStamped)")
-    parser.add_argument("--rate", type=float, default=1.0, help="speed factor (2 = twice as fast)")
-    parser.add_argument("--topic", default="/probe/pose", help="topic to publish on")
-    parser.add_argument("--bag-topic", default=None, help="topic to read from the bag (default: --topic)")
-    parser.add_argument("--restamp", action="store_true",
-                        help="set header.stamp to the publish time (for a node that saw later stamps)")
-    parser.add_argument("--qos", choices=("reliable", "sensor_data"), default="reliable")
-    parser.add_argument("--wait", type=float, default=10.0, metavar="S",
-                        help="wait up to S seconds for a subscriber before starting")
-    rclpy.init(args=["deformus_replay", *argv])
-    try:
-        args = parser.parse_args(rclpy.utilities.remove_ros_args(["deformus_replay", *argv])[1:])
-        if not (args.rate > 0 and math.isfinite(args.rate)):
-            parser.error(f"--rate: got {args.rate}, expected a positive number")
-        bag_topic = args.bag_topic or args.topic
-        try:
-            rec = read_recording(args.bag, [bag_topic])
-        except RecordingError as e:
-            print(f"deformus replay: error: {e}", file=sys.stderr)
-            return 2
-        poses = [m for m in rec.messages if isinstance(m.msg, PoseStamped)]
-        if not poses:
-            print(f"deformus replay: error: {args.bag}: no geometry_msgs/PoseStamped on {bag_topic} "
-                  f"(topics: {', '.join(sorted(rec.topics)) or 'none'})", file=sys.stderr)
-            return 2
-        if rec.truncated:
-            print(f"deformus replay: warning: {args.bag}: {rec.problem}; replaying the {len(poses)} poses "
-                  "before the cut", file=sys.stderr)
-        return _replay(poses, args)
-    finally:
-        rclpy.try_shutdown()
-
-
-def _replay(poses, args) -> int:
-    node = rclpy.create_node("deformus_replay")
-    qos = (QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-           if args.qos == "reliable" else qos_profile_sensor_data)
-    pub = node.create_publisher(PoseStamped, args.topic, qos)
-    log = node.get_logger()
-    try:
-        deadline = time.monotonic() + args.wait
-        while pub.get_subscription_count() == 0 and time.monotonic() < deadline and rclpy.ok():
-            time.sleep(0.02)
-        if pub.get_subscription_count() == 0:
-            log.warning(f"no subscriber on {args.topic} after {args.wait:g} s; publishing anyway")
-        log.info(f"replaying {len(poses)} poses at {args.rate:g}x on {args.topic}")
-        t0_log, t0 = poses[0].log_time_ns, time.monotonic()
-        for item in poses:
-            due = t0 + (item.log_time_ns - t0_log) * 1e-9 / args.rate
-            while rclpy.ok() and (wait := due - time.monotonic()) > 0:
-                time.sleep(min(wait, 0.1))
-            if not rclpy.ok():
-                log.info("interrupted")
-                return 130
-            if args.restamp:
-                item.msg.header.stamp = node.get_clock().now().to_msg()
-            pub.publish(item.msg)
-        if args.qos == "reliable":
-            pub.wait_for_all_acked(rclpy.duration.Duration(seconds=5.0))
-        log.info(f"published {len(poses)} poses")
-        return 0
-    except (KeyboardInterrupt, ExternalShutdownException):
-        return 130
-    finally:
-        node.destroy_node()
 
 
 if __name__ == "__main__":

@@ -158,6 +158,11 @@ class McapRecorder:
     def __exit__(self, *exc):
         self.close()
 
+    def set_qos(self, topic: str, qos: str) -> None:
+        """QoS YAML to store for `topic` when its channel is registered (its first message)."""
+        with self._lock:
+            self._qos[topic] = qos
+
     def write(self, topic: str, msg: Any, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         self.write_serialized(topic, type_name(msg), serialize_message(msg), log_time_ns, publish_time_ns,
                               schema=lambda: message_definition(type(msg)))
@@ -271,6 +276,60 @@ def image_message(frame, stamp, frame_id: str = "us_probe"):
     msg.step = msg.width
     msg.data = bmode.tobytes()  # assigning the array itself is ~500x slower
     return msg
+
+
+def probe_wrench(frame) -> tuple[np.ndarray, np.ndarray]:
+    """(force N, torque N m) that the tissue exerts on the probe, in the probe frame, the torque about the
+    probe-face centre: what a wrist force/torque sensor at the face would read. Zero out of contact.
+
+    The frame holds the probe's force on the tissue and its torque about the face centre, in the phantom
+    frame; the tissue's reaction is their negative, and R^T (R's columns = probe axes) expresses it in the
+    probe frame."""
+    rotation = np.asarray(frame.pose.rotation, dtype=float)
+    force = frame.contact_force_n
+    torque = getattr(frame, "contact_torque_n_m", None)
+    force_probe = np.zeros(3) if force is None else -(rotation.T @ np.asarray(force, dtype=float))
+    torque_probe = np.zeros(3) if torque is None else -(rotation.T @ np.asarray(torque, dtype=float))
+    return force_probe + 0.0, torque_probe + 0.0  # + 0.0: no negative zeros in what is published
+
+
+def wrench_message(frame, stamp, frame_id: str = "us_probe"):
+    """geometry_msgs/WrenchStamped of `probe_wrench(frame)`; `stamp` is a builtin_interfaces/Time or int ns."""
+    from geometry_msgs.msg import WrenchStamped
+    force, torque = probe_wrench(frame)
+    msg = WrenchStamped()
+    msg.header.stamp = _stamp(stamp) if isinstance(stamp, (int, np.integer)) else stamp
+    msg.header.frame_id = frame_id
+    msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z = (float(v) for v in force)
+    msg.wrench.torque.x, msg.wrench.torque.y, msg.wrench.torque.z = (float(v) for v in torque)
+    return msg
+
+
+def image_geometry(frame) -> dict:
+    """The pixel grid of a frame's image: size, spacing of pixel centres and centre of pixel (0, 0) in the
+    probe frame (x lateral grows with the column, z depth with the row), metres."""
+    x, z = np.asarray(frame.x_m, dtype=float), np.asarray(frame.z_m, dtype=float)
+    dx = float((x[-1] - x[0]) / (len(x) - 1)) if len(x) > 1 else 0.0
+    dz = float((z[-1] - z[0]) / (len(z) - 1)) if len(z) > 1 else 0.0
+    return {"image.width": len(x), "image.height": len(z), "image.pixel_spacing_m": [dx, dz],
+            "image.origin_m": [float(x[0]), float(z[0])]}
+
+
+def geometry_values(geometry: dict) -> dict[str, str]:
+    """`image_geometry` as diagnostic strings ('0.0001 0.0001')."""
+    return {k: " ".join(f"{v:.9g}" for v in value) if isinstance(value, list) else str(value)
+            for k, value in geometry.items()}
+
+
+def recording_metadata(scene, preset: str, mode: str, tracker_to_phantom, tracker_frame: str,
+                       phantom_frame: str, image_frame: str) -> dict:
+    """The `deformus` metadata record, the same for the node's recordings and offline ones."""
+    transform = tuple(tracker_to_phantom.translation_m) + tuple(tracker_to_phantom.rotation_wxyz)
+    return {"deformus_ros_version": __version__, "scene_file": scene.source, "scene_name": scene.name,
+            "scene_hash": scene.content_hash, "scene_resolved_json": scene.resolved, "seed": scene.seed,
+            "preset": preset, "mode": mode, "tracker_to_phantom": " ".join(f"{x:.9g}" for x in transform),
+            "tracker_frame": tracker_frame, "phantom_frame": phantom_frame, "image_frame": image_frame,
+            "started_unix_ns": time.time_ns()}
 
 
 DIAGNOSTIC_NAME = "deformus: ultrasound simulation"

@@ -94,12 +94,12 @@ class FrameScheduler:
             prepare = getattr(simulator, "prepare", None)
             seconds = prepare() if callable(prepare) else {}
         except Exception as e:
+            self._listener.on_failed(f"simulator could not be built: {type(e).__name__}: {e}",
+                                     traceback.format_exc())
             with self._lock:
                 self._building -= 1
                 if self._simulator is None and self._pending is None and not self._building:
                     self.state = "failed"
-            self._listener.on_failed(f"simulator could not be built: {type(e).__name__}: {e}",
-                                     traceback.format_exc())
             return
         with self._lock:
             self._building -= 1

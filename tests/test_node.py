@@ -17,13 +17,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseStamped
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseStamped, WrenchStamped
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
+from rcl_interfaces.msg import ParameterType
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 from visualization_msgs.msg import MarkerArray
@@ -36,30 +37,37 @@ TESTS = Path(__file__).resolve().parent
 
 
 class FakeSimulator:
-    """Frame-like output that depends on every pose value, so an unchecked NaN would show in the envelope."""
+    """deform/render whose frame depends on every pose value, so an unchecked NaN would show in the envelope.
+    `gate`/`delay_s` hold the mechanics stage."""
 
     def __init__(self, scene=None, preset=None, gate: threading.Event | None = None, delay_s: float = 0.0):
+        self.scene, self.preset = scene, preset
         self.gate, self.delay_s, self.envelopes = gate, delay_s, []
         self.x_m = (np.arange(30) + 0.5) * 1e-3 - 15e-3
         self.z_m = (np.arange(20) + 0.5) * 1e-3
 
-    def simulate(self, pose):
+    def deform(self, pose):
         if self.gate is not None:
             self.gate.wait(10)
         if self.delay_s:
             time.sleep(self.delay_s)
-        depth = max(0.0, -float(pose.position_m[2]))
+        return SimpleNamespace(pose=pose, depth=max(0.0, -float(pose.position_m[2])))
+
+    def render(self, deformation):
+        pose, depth = deformation.pose, deformation.depth
         envelope = (np.outer(np.exp(-self.z_m * 50), np.ones(30)) * (1 + np.tanh(pose.rotation.sum()))
                     + depth).astype(np.float32)
         self.envelopes.append(envelope)
         bmode = np.clip(envelope / max(float(envelope.max()), 1e-12) * 255, 0, 255).astype(np.uint8)
         bmode[0, 0] = int(round(pose.position_m[0] * 1e3)) % 256  # tells the frames apart
+        touching = depth > 0
         return SimpleNamespace(
             bmode=bmode, envelope=envelope, x_m=self.x_m, z_m=self.z_m, stages=("backprojection", "imaging"),
             stage_seconds={"backprojection": 1e-4, "imaging": 2e-3, "imaging.das": 1e-3},
-            indentation_m=depth, contact_force_n=np.array([0.0, 0.0, 40.0 * depth]) if depth else None,
-            contact_area_m2=1e-4 if depth else 0.0, max_displacement_m=depth, pose=pose,
-            displacement_at=(lambda pts: np.tile([0.0, 0.0, -depth], (len(pts), 1))) if depth else None)
+            indentation_m=depth, contact_force_n=np.array([0.01, 0.0, -40.0 * depth]) if touching else None,
+            contact_torque_n_m=np.array([0.0, 0.002, 0.0]) if touching else None,
+            contact_area_m2=1e-4 if touching else 0.0, max_displacement_m=depth, pose=pose,
+            displacement_at=(lambda pts: np.tile([0.0, 0.0, -depth], (len(pts), 1))) if touching else None)
 
 
 class Harness:
@@ -72,22 +80,30 @@ class Harness:
         self.probe = rclpy.create_node("probe", context=self.ctx)
         qos = QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE)
         self.pub = self.probe.create_publisher(PoseStamped, "/probe/pose", qos)
-        self.images, self.diagnostics, self.markers = [], [], []
+        self.images, self.diagnostics, self.markers, self.wrenches = [], [], [], []
         self.image_sub = self.probe.create_subscription(Image, "/us/bmode", self.images.append, qos)
         self.probe.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, 100)
         self.probe.create_subscription(MarkerArray, "/us/markers", self.markers.append, qos)
+        self.probe.create_subscription(WrenchStamped, "/probe/wrench", self.wrenches.append, qos)
         self.executor.add_node(self.probe)
         self.node = None
+        self.presets, self.scenes = [], []
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
         self.thread.start()
 
     def start(self, simulator=None, **params) -> DeformusNode:
         self.simulator = simulator or FakeSimulator()
-        self.node = DeformusNode(simulator_factory=lambda scene, preset: self.simulator, context=self.ctx,
+
+        def factory(scene, preset):
+            self.presets.append(preset)
+            self.scenes.append(scene)
+            return self.simulator
+
+        self.node = DeformusNode(simulator_factory=factory, context=self.ctx,
                                  parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
         self.executor.add_node(self.node)
         wait_for(lambda: self.pub.get_subscription_count() and self.image_sub.get_publisher_count())
-        wait_for(lambda: self.node._state == "running")
+        wait_for(lambda: self.node.state == "running")
         return self.node
 
     def send(self, stamp_ns, position=(0.0, 0.0, -0.001), q=DOWN, frame_id="tracker"):
@@ -95,6 +111,10 @@ class Harness:
 
     def status(self) -> dict[str, str]:
         return {kv.key: kv.value for kv in self.node.diagnostics().status[0].values}
+
+    def level_and_message(self):
+        status = self.node.diagnostics().status[0]
+        return status.level, status.message
 
     def close(self):
         if self.node is not None:
@@ -122,23 +142,30 @@ def ros():
 
 
 # --------------------------------------------------------------------------------------------- in-process
-def test_image_has_pose_stamp_frame_and_pixel_geometry(ros):
+def test_image_wrench_and_markers_have_the_pose_stamp_frames_and_pixel_geometry(ros):
     node = ros.start()
+    assert ros.presets == ["preview"]  # realtime mode defaults to the preview preset
     ros.send(1_234_567_891, position=(0.007, 0.0, -0.002))
-    wait_for(lambda: ros.images and ros.markers, what="an image and markers")
+    wait_for(lambda: ros.images and ros.markers and ros.wrenches, what="an image, markers and a wrench")
     img = ros.images[0]
     assert stamp_to_ns(img.header.stamp) == 1_234_567_891
     assert (img.header.frame_id, img.encoding, img.height, img.width, img.step) == ("us_probe", "mono8", 20, 30, 30)
     assert image_array(img)[0, 0] == 7
+    # the wrench the tissue exerts on the probe, in us_probe: the probe (beam down) pressed 0.08 N into the
+    # tissue, so the tissue pushes it back against its beam (-z of us_probe); probe x = phantom x, y = -y
+    wrench = ros.wrenches[0]
+    assert stamp_to_ns(wrench.header.stamp) == 1_234_567_891 and wrench.header.frame_id == "us_probe"
+    f, t = wrench.wrench.force, wrench.wrench.torque
+    assert (f.x, f.y, f.z) == pytest.approx((-0.01, 0.0, -0.08))
+    assert (t.x, t.y, t.z) == pytest.approx((0.0, 0.002, 0.0))
     # the pixel grid reaches consumers as read-only parameters, and in every diagnostics message
     assert node.get_parameter("image.pixel_spacing_m").value == pytest.approx([1e-3, 1e-3])
     assert node.get_parameter("image.origin_m").value == pytest.approx([-14.5e-3, 0.5e-3])
-    wait_for(lambda: any(kv.key == "stages" for d in ros.diagnostics for kv in d.status[0].values))
-    diag = next({kv.key: kv.value for kv in d.status[0].values} for d in reversed(ros.diagnostics)
-                if any(kv.key == "stages" for kv in d.status[0].values))
-    assert diag["stages"] == "backprojection,imaging"
+    assert not node.set_parameters([Parameter("image.width", value=3)])[0].successful
+    diag = ros.status()
+    assert diag["stages"] == "backprojection,imaging" and diag["preset"] == "preview"
     assert float(diag["stage_s.imaging"]) == pytest.approx(2e-3)
-    assert float(diag["contact_force_n"].split()[2]) == pytest.approx(0.08)
+    assert diag["wrench.force_n"] == "-0.01 0 -0.08"
     assert diag["image.pixel_spacing_m"] == "0.001 0.001" and diag["image.width"] == "30"
     assert diag["frames_published"] == "1" and diag["poses_rejected"] == "0"
     # markers: the probe body, and the vessel rings moved by the frame's displacement field
@@ -146,6 +173,11 @@ def test_image_has_pose_stamp_frame_and_pixel_geometry(ros):
     assert probe.header.frame_id == "phantom" and probe.pose.position.z > 0  # body rises above the face
     zs = np.array([p.z for p in wall.points])
     assert zs.max() == pytest.approx(-0.012 + 0.003 - 0.002, abs=1e-6)  # vessel top, pushed down 2 mm
+    # out of contact the wrench is published all the same, and is zero
+    ros.send(1_300_000_000, position=(0.0, 0.0, 0.003))
+    wait_for(lambda: len(ros.wrenches) == 2)
+    f, t = ros.wrenches[1].wrench.force, ros.wrenches[1].wrench.torque
+    assert (f.x, f.y, f.z, t.x, t.y, t.z) == (0.0,) * 6
 
 
 @pytest.mark.parametrize("bad, reason", [
@@ -161,9 +193,9 @@ def test_bad_pose_is_rejected_counted_and_node_keeps_running(ros, bad, reason):
     ros.start()
     ros.send(10, **bad)
     wait_for(lambda: ros.status()["poses_rejected"] == "1", what="the rejection")
-    status = ros.status()
-    assert status[f"rejected.{reason}"] == "1"
-    assert reason.split("_")[0] in ros.node.diagnostics().status[0].message.replace("header.", "")
+    assert ros.status()[f"rejected.{reason}"] == "1"
+    level, message = ros.level_and_message()
+    assert level == DiagnosticStatus.WARN and f"1 rejected ({reason})" in message
     ros.send(20)
     wait_for(lambda: len(ros.images) == 1, what="an image after the bad pose")
     assert stamp_to_ns(ros.images[0].header.stamp) == 20
@@ -175,28 +207,38 @@ def test_stamp_going_backwards_is_rejected(ros):
         ros.send(stamp)
     wait_for(lambda: len(ros.images) == 3)
     assert [stamp_to_ns(i.header.stamp) for i in ros.images] == [100, 300, 400]
-    status = ros.status()
-    assert status["rejected.stamp_backwards"] == "1"
-    assert "earlier than the previous" in status["last_problem"]
+    assert ros.status()["rejected.stamp_backwards"] == "1"
+    assert "earlier than the previous" in ros.level_and_message()[1]
+
+
+def test_poses_in_the_phantom_frame_are_not_transformed(ros):
+    ros.start(mode="replay", tracker_to_phantom=[0.0, 0.0, -0.003, 1.0, 0.0, 0.0, 0.0])
+    ros.send(1, position=(0.0, 0.0, 0.0), frame_id="tracker")  # 3 mm below the tracker origin
+    ros.send(2, position=(0.0, 0.0, 0.0), frame_id="phantom")  # exactly what it says
+    wait_for(lambda: len(ros.images) == 2)
+    depths = [float(e[0, 0] - ros.simulator.envelopes[1][0, 0]) for e in ros.simulator.envelopes]
+    assert depths == pytest.approx([0.003, 0.0], abs=1e-6)
 
 
 def test_realtime_answers_while_computing_and_drops_all_but_newest(ros):
     gate = threading.Event()
-    ros.start(FakeSimulator(gate=gate))
+    node = ros.start(FakeSimulator(gate=gate))
     ros.send(1)
-    wait_for(lambda: ros.node._busy, what="the first frame to start")
+    wait_for(lambda: node._scheduler.snapshot()["mechanics_busy_s"] is not None, what="the first frame to start")
     for i in range(1000):  # a burst well within one second
         ros.send(2 + i)
-    # the executor thread keeps taking poses while the worker is stuck in simulate()
+    # the executor thread keeps taking poses while the mechanics thread is stuck in deform()
     wait_for(lambda: ros.status()["poses_received"] == "1001", what="all poses received during the frame")
-    assert ros.status()["busy"] == "true"
     gate.set()
     wait_for(lambda: len(ros.images) == 2, what="the frame in flight and the newest pose")
-    time.sleep(0.2)
+    assert node.wait_idle(5)
     status = ros.status()
     assert [stamp_to_ns(i.header.stamp) for i in ros.images] == [1, 1001]
     assert status["poses_dropped"] == "999" and status["frames_published"] == "2"
-    assert float(status["drop_rate"]) == pytest.approx(999 / 1001, abs=1e-4)
+    assert float(status["drop_rate_total"]) == pytest.approx(999 / 1001, abs=1e-4)
+    # drops are what realtime mode is for: OK, and shown as a rate
+    level, message = ros.level_and_message()
+    assert level == DiagnosticStatus.OK and "poses dropped (realtime: newest only)" in message
 
 
 def test_replay_mode_simulates_every_pose_in_order(ros):
@@ -209,30 +251,192 @@ def test_replay_mode_simulates_every_pose_in_order(ros):
     assert ros.status()["poses_dropped"] == "0"
 
 
+def test_levels_describe_the_current_period_and_rejection_logs_are_throttled(ros, capfd):
+    node = ros.start(mode="replay", diagnostics_period_s=0.3)
+    capfd.readouterr()
+    for k in range(40):
+        ros.send(10 + k, frame_id="map")
+    wait_for(lambda: ros.status().get("rejected.frame_id") == "40", what="40 rejections")
+    level, message = ros.level_and_message()
+    assert level == DiagnosticStatus.WARN and "40 rejected (frame_id): pose: header.frame_id: got 'map'" in message
+    ros.send(100)
+    wait_for(lambda: len(ros.images) == 1)
+    time.sleep(0.7)  # two periods: the rejections are history
+    level, message = ros.level_and_message()
+    assert level == DiagnosticStatus.OK and "map" not in message
+    assert ros.status()["rejected.frame_id"] == "40"  # the totals stay
+    err = capfd.readouterr().err
+    assert err.count("pose rejected (frame_id)") == 1
+    assert "39 more poses rejected (frame_id) in the last 0.3 s" in err
+
+
+def test_a_simulator_that_cannot_be_built_is_an_error(ros):
+    def broken(scene, preset):
+        raise RuntimeError("no GPU here")
+
+    node = DeformusNode(simulator_factory=broken, context=ros.ctx)
+    ros.node = node
+    wait_for(lambda: node.state == "failed")
+    level, message = ros.level_and_message()
+    assert level == DiagnosticStatus.ERROR and "no GPU here" in message
+
+
 def test_recording_holds_what_was_published_and_closes_valid(ros, tmp_path):
     out = tmp_path / "rec.mcap"
     ros.start(mode="replay", record=str(out))
     for k in range(5):
         ros.send(10 + k, position=(0.001 * k, 0.0, -0.001))
     ros.send(9, position=(0.0, 0.0, -0.001))  # backwards: rejected, still recorded as input
-    wait_for(lambda: len(ros.images) == 5)
+    wait_for(lambda: len(ros.images) == 5 and len(ros.wrenches) == 5)
     ros.node.destroy_node()
     ros.node = None
     rec = read_recording(out)
     assert not rec.truncated
-    images = [m.msg for m in rec.messages if m.topic == "/us/bmode"]
-    poses = [m.msg for m in rec.messages if m.topic == "/probe/pose"]
-    assert len(poses) == 6 and [stamp_to_ns(p.header.stamp) for p in poses][-1] == 9
-    assert [stamp_to_ns(i.header.stamp) for i in images] == [stamp_to_ns(i.header.stamp) for i in ros.images]
-    for got, sent in zip(images, ros.images):
+    by_topic = {}
+    for m in rec.messages:
+        by_topic.setdefault(m.topic, []).append(m.msg)
+    assert len(by_topic["/probe/pose"]) == 6 and stamp_to_ns(by_topic["/probe/pose"][-1].header.stamp) == 9
+    assert [stamp_to_ns(i.header.stamp) for i in by_topic["/us/bmode"]] == [stamp_to_ns(i.header.stamp)
+                                                                             for i in ros.images]
+    for got, sent in zip(by_topic["/us/bmode"], ros.images):
         assert np.array_equal(image_array(got), image_array(sent))
-    assert any(m.topic == "/diagnostics" for m in rec.messages)
+    assert [w.wrench.force.z for w in by_topic["/probe/wrench"]] == [w.wrench.force.z for w in ros.wrenches]
+    assert "/diagnostics" in by_topic
     assert rec.metadata["deformus"]["scene_name"] == "vessel_phantom"
+    assert rec.metadata["deformus"]["preset"] == "fast"  # replay mode: the scene's preset
     assert rec.metadata["image_geometry"]["image.pixel_spacing_m"] == "[0.001, 0.001]"
 
 
-class RecordingSimulator:
-    """The real pipeline (preview preset), keeping every envelope it produced."""
+def test_a_bad_record_path_or_a_typo_is_an_error_naming_the_parameter(ros, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(ValueError, match="parameter record: cannot write"):
+        DeformusNode(simulator_factory=FakeSimulator, context=ros.ctx, node_name="bad_record",
+                     parameter_overrides=[Parameter("record", value=str(blocker / "x.mcap"))])
+    with pytest.raises(ValueError, match="unknown parameter 'presett' \\(did you mean 'preset'\\?\\)"):
+        DeformusNode(simulator_factory=FakeSimulator, context=ros.ctx, node_name="typo",
+                     parameter_overrides=[Parameter("presett", value="fast")])
+
+
+def test_every_parameter_can_be_listed_and_read_in_one_request_from_another_node(ros):
+    from rclpy.parameter_client import AsyncParameterClient
+    node = ros.start()
+    ros.send(1)
+    wait_for(lambda: ros.images)  # image.* are declared too
+    client = AsyncParameterClient(ros.probe, "deformus")
+    assert client.wait_for_services(5)
+    future = client.list_parameters()
+    wait_for(future.done)
+    names = list(future.result().result.names)
+    assert {"scene_overrides", "tracker_to_phantom", "preset", "image.width", "effects.friction",
+            "dynamic_range_db"} <= set(names)
+    future = client.get_parameters(names)
+    wait_for(future.done)
+    values = future.result().values
+    assert len(values) == len(names)
+    got = dict(zip(names, values))
+    assert got["scene_overrides"].type == ParameterType.PARAMETER_STRING_ARRAY
+    assert list(got["tracker_to_phantom"].double_array_value) == []
+    assert got["dynamic_range_db"].double_value == 40.0
+    # a read-only parameter is refused through the service too, with the reason
+    future = client.set_parameters([Parameter("mode", value="replay")])
+    wait_for(future.done)
+    assert not future.result().results[0].successful and "read-only" in future.result().results[0].reason
+    assert node.mode == "realtime"
+
+
+def _frame_setting(ros, key, stamp):
+    ros.send(stamp)
+    wait_for(lambda: ros.status().get("frame_stamp_s") == f"{stamp * 1e-9:.9f}", what=f"frame {stamp}")
+    return ros.status()[key]
+
+
+def test_runtime_parameters_are_validated_and_apply_from_the_next_frame(ros, tmp_path):
+    out = tmp_path / "rec.mcap"
+    node = ros.start(mode="replay", record=str(out))
+    assert _frame_setting(ros, "frame.preset", 1) == "fast"
+
+    def set_(**values):
+        return [r for r in node.set_parameters([Parameter(k, value=v) for k, v in values.items()])]
+
+    bad = set_(preset="nope")[0]
+    assert not bad.successful and "parameter preset: got 'nope'" in bad.reason
+    assert not set_(**{"effects.friction": "maybe"})[0].successful
+    assert not set_(dynamic_range_db=500.0)[0].successful  # the scene's own validation, with its message
+    assert not set_(image_topic="relative")[0].successful
+    assert set_(preset="preview")[0].successful
+    wait_for(lambda: ros.presets == ["fast", "preview"])
+    wait_for(lambda: not node._scheduler.snapshot()["building"])
+    assert _frame_setting(ros, "frame.preset", 2) == "preview"
+    assert set_(dynamic_range_db=55.0)[0].successful
+    wait_for(lambda: not node._scheduler.snapshot()["building"] and len(ros.presets) == 3)
+    assert _frame_setting(ros, "frame.dynamic_range_db", 3) == "55"
+    assert ros.scenes[-1].acquisition.dynamic_range_db == 55.0  # built with the changed scene
+    assert set_(**{"effects.friction": "off"})[0].successful
+    wait_for(lambda: len(ros.presets) == 4 and not node._scheduler.snapshot()["building"])
+    assert ros.scenes[-1].effects["friction"] == "off"
+    assert ros.scenes[-1].acquisition.dynamic_range_db == 55.0  # earlier changes stay
+    # acceptance and output parameters change at once
+    assert set_(max_distance_m=0.001)[0].successful
+    ros.send(4, position=(0.0, 0.0, 0.01))  # 10 mm above the phantom
+    wait_for(lambda: ros.status().get("rejected.outside_phantom") == "1")
+    renamed = []
+    ros.probe.create_subscription(Image, "/us/renamed", renamed.append, 10)
+    assert set_(image_topic="/us/renamed")[0].successful
+    wait_for(lambda: ros.image_sub.get_publisher_count() == 0)
+    ros.send(5)
+    wait_for(lambda: renamed, what="an image on the renamed topic")
+    assert ros.status()["parameter_changes"] == "5"
+    node.destroy_node()
+    ros.node = None
+    rec = read_recording(out)
+    assert rec.metadata["parameter_change.1"]["preset"] == '"preview"'
+    assert any(m.topic == "/us/renamed" for m in rec.messages)
+
+
+def test_scene_reload_keeps_serving_until_the_new_scene_is_ready(ros, tmp_path, scene_path):
+    import shutil
+    from std_srvs.srv import Trigger
+    scene_file = tmp_path / "scene.yaml"
+    shutil.copy(scene_path, scene_file)
+    (tmp_path / "L11-5v.yaml").write_text((scene_path.parent.parent / "probes" / "L11-5v.yaml").read_text())
+    scene_file.write_text(scene_file.read_text().replace("../probes/L11-5v.yaml", "L11-5v.yaml"))
+    release = threading.Event()
+    built = []
+
+    def factory(scene, preset):
+        if built:
+            assert release.wait(20)  # a slow rebuild
+        built.append(scene)
+        return FakeSimulator(scene, preset)
+
+    node = DeformusNode(simulator_factory=factory, context=ros.ctx, parameter_overrides=[
+        Parameter("scene", value=str(scene_file)), Parameter("mode", value="replay")])
+    ros.node = node
+    ros.executor.add_node(node)
+    wait_for(lambda: node.state == "running")
+    first_hash = built[0].content_hash
+    scene_file.write_text(scene_file.read_text().replace("seed: 20251", "seed: 7"))
+    client = ros.probe.create_client(Trigger, "/deformus/reload_scene")
+    assert client.wait_for_service(5)
+    future = client.call_async(Trigger.Request())
+    wait_for(future.done)
+    assert future.result().success and "serves until it is ready" in future.result().message
+    _frame_setting(ros, "frame.scene", 1)
+    assert ros.status()["frame.scene"] == f"vessel_phantom ({first_hash})"  # old scene, still serving
+    assert ros.status()["building"] == "true"
+    release.set()
+    wait_for(lambda: not node._scheduler.snapshot()["building"])
+    assert built[1].seed == 7
+    assert _frame_setting(ros, "frame.scene", 2) == f"vessel_phantom ({built[1].content_hash})"
+    scene_file.write_text("name: [broken")
+    future = client.call_async(Trigger.Request())
+    wait_for(future.done)
+    assert not future.result().success and str(scene_file) in future.result().message
+
+
+class PipelineRecorder:
+    """The real pipeline (preview preset), keeping every envelope it rendered."""
 
     def __init__(self, scene, preset):
         from deformus_ros.pipeline import Simulator
@@ -242,15 +446,18 @@ class RecordingSimulator:
     def prepare(self):
         return self.simulator.prepare()
 
-    def simulate(self, pose):
-        frame = self.simulator.simulate(pose)
+    def deform(self, pose):
+        return self.simulator.deform(pose)
+
+    def render(self, deformation):
+        frame = self.simulator.render(deformation)
         self.envelopes.append(frame.envelope)
         return frame
 
 
 def test_random_poses_never_crash_or_give_nan_pixels(ros, scene):
     """Property: whatever arrives, the node keeps going; every accepted pose gives a finite image."""
-    sim = RecordingSimulator(scene, "preview")
+    sim = PipelineRecorder(scene, "preview")
     sim.prepare()  # JIT compile and FEM precompute (cold in CI) before the node's start-up timeout runs
     ros.start(sim, mode="replay")
     near = st.floats(-0.035, 0.035, allow_nan=False)  # over the phantom
@@ -284,6 +491,7 @@ import json, sys, time
 import rclpy
 from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import Image
+from rcl_interfaces.msg import ParameterType
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from deformus_ros.recording import pose_message, stamp_to_ns
 n_poses = int(sys.argv[1])
@@ -373,8 +581,8 @@ def test_real_simulator_preview_preset(ros):
     ros.node = node
     ros.executor.add_node(node)
     wait_for(lambda: ros.pub.get_subscription_count() and ros.image_sub.get_publisher_count())
-    wait_for(lambda: node._state != "starting", timeout=300, what="the simulator to build")
-    assert node._state == "running", node._last_problem
+    wait_for(lambda: node.state != "starting", timeout=300, what="the simulator to build")
+    assert node.state == "running", ros.level_and_message()
     depths = (-0.002, 0.005, -0.001, -0.003, 0.002, -0.0015)  # in the tissue, or above it: no contact
     for stamp, z in enumerate(depths, start=5):
         ros.send(stamp, position=(0.0, 0.0, z))
