@@ -1,6 +1,8 @@
 """The `deformus` command: check-scene, frame, simulate, demo, bench, node, replay.
 
-Exit status 0 on success, 2 on invalid input (scene, pose, trajectory), with the error on stderr.
+Exit status: 0 on success; 2 on invalid input (scene, pose, trajectory, recording), with the error on
+stderr - for `simulate` and `demo` also when any pose was refused (the others are still simulated and
+recorded); 130 when interrupted (Ctrl-C: a summary, and a valid MCAP of what was done).
 """
 from __future__ import annotations
 
@@ -11,6 +13,8 @@ from pathlib import Path
 from .paths import default_scene_path
 from .pose import PoseError
 from .scene import SceneError
+
+EXIT_INVALID_INPUT, EXIT_INTERRUPTED = 2, 130
 
 
 def _input_errors() -> tuple:
@@ -135,11 +139,17 @@ def cmd_simulate(args) -> int:
     poses = read_trajectory(args.trajectory)
     result = simulate_sequence(scene, poses, args.out, preset=args.preset, png_dir=args.png_dir,
                                gif=args.gif, progress=sys.stderr.isatty())
-    _print_stage_table(result.frames, result.warm_up_seconds)
-    print(f"{len(result.frames)} frames written to {args.out}; {len(result.rejected)} poses rejected")
+    if result.frames:
+        _print_stage_table(result.frames, result.warm_up_seconds)
     for reason in result.rejected:
         print(f"  rejected: {reason}", file=sys.stderr)
-    return 0
+    print(f"{len(result.frames)} frames written to {args.out}; {result.summary(len(poses))}")
+    return _sequence_status(result)
+
+
+def _sequence_status(result) -> int:
+    """130 when interrupted, 2 when a pose was refused (everything else was still written), else 0."""
+    return EXIT_INTERRUPTED if result.interrupted else EXIT_INVALID_INPUT if result.rejected else 0
 
 
 def cmd_demo(args) -> int:
@@ -155,14 +165,18 @@ def cmd_demo(args) -> int:
           f"scene {scene.name} -> {out}/")
     result = simulate_sequence(scene, poses, out / "demo.mcap", preset=args.preset or "fast",
                                png_dir=out / "frames", gif=out / "demo.gif", progress=sys.stderr.isatty())
-    save_contact_sheet(out / "contact_sheet.png", result.frames,
-                       [frame_title(i, f) for i, f in enumerate(result.frames)])
-    _print_stage_table(result.frames, result.warm_up_seconds)
-    for i, f in enumerate(result.frames):
+    for reason in result.rejected:  # the demo's own trajectory: a refused frame is a failure, not a gap
+        print(f"deformus demo: frame refused: {reason}", file=sys.stderr)
+    if result.frames:
+        save_contact_sheet(out / "contact_sheet.png", result.frames,
+                           [frame_title(i, f) for i, f in zip(result.indices, result.frames)])
+        _print_stage_table(result.frames, result.warm_up_seconds)
+    for i, f in zip(result.indices, result.frames):
         print(f"frame {i}: indentation {f.indentation_m * 1e3:.2f} mm, contact area {f.contact_area_m2 * 1e6:.0f} "
               f"mm^2, max |u| {f.max_displacement_m * 1e3:.2f} mm, stages {', '.join(f.stages)}")
-    print(f"wrote {out / 'demo.mcap'}, {out / 'contact_sheet.png'}, {out / 'demo.gif'}, {out / 'frames'}/")
-    return 0
+    print(f"{result.summary(len(poses))}; wrote {out / 'demo.mcap'}, {out / 'contact_sheet.png'}, "
+          f"{out / 'demo.gif'}, {out / 'frames'}/")
+    return _sequence_status(result)
 
 
 def cmd_bench(args) -> int:
@@ -223,7 +237,10 @@ def main(argv: list[str] | None = None) -> int:
         return args.run(args)
     except _input_errors() as e:
         print(f"deformus {args.command}: {e}", file=sys.stderr)
-        return 2
+        return EXIT_INVALID_INPUT
+    except KeyboardInterrupt:
+        print(f"deformus {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

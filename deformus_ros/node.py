@@ -38,7 +38,7 @@ from .markers import frame_markers
 from .paths import default_scene_path
 from .pose import PoseError
 from .recording import (McapRecorder, diagnostics_message, frame_diagnostics, geometry_values, image_geometry,
-                        image_message, probe_wrench, qos_yaml, recording_metadata, stamp_to_ns, wrench_message)
+                        image_message, qos_yaml, recording_metadata, stamp_to_ns, wrench_message)
 from .scene import PRESETS, Scene, SceneError, load_scene
 from .scheduling import MODES, PREPARATION_STAGES, FrameScheduler, Job, Listener, period_status
 
@@ -472,13 +472,10 @@ class DeformusNode(Node):
             self.recorder.add_metadata("image_geometry", {**geometry, "frame_id": self._frames["image"]})
 
     def _frame_values(self, frame, compute_s: float, job: Job, settings: dict) -> dict[str, str]:
-        force, torque = probe_wrench(frame)
         scene = settings["scene"]
         values = {**frame_diagnostics(frame), "compute_s": f"{compute_s:.6f}",
                   "latency_s": f"{(time.monotonic_ns() - job.received_ns) * 1e-9:.6f}",
                   "frame_stamp_s": f"{job.stamp_ns * 1e-9:.9f}",
-                  "wrench.force_n": " ".join(f"{v:.6g}" for v in force),
-                  "wrench.torque_n_m": " ".join(f"{v:.6g}" for v in torque),
                   "frame.preset": settings["preset"], "frame.scene": f"{scene.name} ({scene.content_hash})",
                   "frame.dynamic_range_db": f"{scene.acquisition.dynamic_range_db:g}"}
         effects = getattr(frame, "effects", None)

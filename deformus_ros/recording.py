@@ -252,7 +252,8 @@ class McapRecorder:
 
 
 # --------------------------------------------------------------------------------------------- messages
-def _stamp(stamp_ns: int):
+def stamp_message(stamp_ns: int):
+    """builtin_interfaces/Time of an integer time in ns."""
     from builtin_interfaces.msg import Time
     return Time(sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000))
 
@@ -268,7 +269,7 @@ def image_message(frame, stamp, frame_id: str = "us_probe"):
     if bmode.ndim != 2:
         raise ValueError(f"frame.bmode: got shape {bmode.shape}, expected (rows, columns)")
     msg = Image()
-    msg.header.stamp = _stamp(stamp) if isinstance(stamp, (int, np.integer)) else stamp
+    msg.header.stamp = stamp_message(stamp) if isinstance(stamp, (int, np.integer)) else stamp
     msg.header.frame_id = frame_id
     msg.height, msg.width = (int(n) for n in bmode.shape)
     msg.encoding = "mono8"
@@ -298,7 +299,7 @@ def wrench_message(frame, stamp, frame_id: str = "us_probe"):
     from geometry_msgs.msg import WrenchStamped
     force, torque = probe_wrench(frame)
     msg = WrenchStamped()
-    msg.header.stamp = _stamp(stamp) if isinstance(stamp, (int, np.integer)) else stamp
+    msg.header.stamp = stamp_message(stamp) if isinstance(stamp, (int, np.integer)) else stamp
     msg.header.frame_id = frame_id
     msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z = (float(v) for v in force)
     msg.wrench.torque.x, msg.wrench.torque.y, msg.wrench.torque.z = (float(v) for v in torque)
@@ -347,6 +348,9 @@ def frame_diagnostics(frame) -> dict[str, str]:
         force = np.asarray(frame.contact_force_n, dtype=float)
         values["contact_force_n"] = " ".join(f"{v:.6g}" for v in force)
         values["contact_force_norm_n"] = f"{float(np.linalg.norm(force)):.6g}"
+    force_probe, torque_probe = probe_wrench(frame)
+    values["wrench.force_n"] = " ".join(f"{v:.6g}" for v in force_probe)
+    values["wrench.torque_n_m"] = " ".join(f"{v:.6g}" for v in torque_probe)
     for stage, seconds in frame.stage_seconds.items():
         values[f"stage_s.{stage}"] = f"{seconds:.6f}"
     values["total_s"] = f"{sum(v for k, v in frame.stage_seconds.items() if '.' not in k):.6f}"
@@ -369,7 +373,7 @@ def diagnostics_message(stamp, frame=None, *, rejected: int = 0, error: str = ""
                               DiagnosticStatus.OK if level is None else level,
                               message=error or "ok", values=[KeyValue(key=k, value=v) for k, v in kv.items()])
     msg = DiagnosticArray(status=[status])
-    msg.header.stamp = _stamp(stamp) if isinstance(stamp, (int, np.integer)) else stamp
+    msg.header.stamp = stamp_message(stamp) if isinstance(stamp, (int, np.integer)) else stamp
     return msg
 
 
@@ -377,7 +381,7 @@ def pose_message(stamp_ns: int, frame_id: str, position_m, orientation_wxyz):
     """geometry_msgs/PoseStamped from a position (m) and a (w, x, y, z) quaternion."""
     from geometry_msgs.msg import PoseStamped
     msg = PoseStamped()
-    msg.header.stamp = _stamp(stamp_ns)
+    msg.header.stamp = stamp_message(stamp_ns)
     msg.header.frame_id = frame_id
     p, q = msg.pose.position, msg.pose.orientation
     p.x, p.y, p.z = (float(v) for v in position_m)

@@ -17,7 +17,8 @@ from deformus_ros.recording import (McapRecorder, RecordingError, diagnostics_me
 FRAME = SimpleNamespace(
     bmode=(np.arange(20 * 30) % 251).astype(np.uint8).reshape(20, 30), stages=("backprojection", "contact"),
     stage_seconds={"backprojection": 0.001, "contact": 0.002, "imaging.das": 0.0005}, indentation_m=0.002,
-    contact_force_n=np.array([0.1, 0.0, 1.5]), contact_area_m2=1.2e-4, max_displacement_m=0.0021)
+    contact_force_n=np.array([0.1, 0.0, 1.5]), contact_torque_n_m=np.array([0.0, 0.01, 0.0]), contact_area_m2=1.2e-4,
+    max_displacement_m=0.0021, pose=SimpleNamespace(rotation=np.diag([1.0, -1.0, -1.0])))
 
 
 def _write(path: Path, n: int = 12) -> None:
