@@ -223,9 +223,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("bench/results"))
     p.set_defaults(run=cmd_bench)
 
-    for name, help_text in (("node", "the ROS 2 simulator node"), ("replay", "publish a recording's poses")):
+    for name, module, help_text in (("node", "node", "the ROS 2 simulator node"),
+                                    ("replay", "replay", "publish a recording's poses to the node"),
+                                    ("force-servo", "force_servo", "lower the probe to a target force through "
+                                                                   "the node's topics")):
         p = sub.add_parser(name, help=help_text, add_help=False)
-        p.set_defaults(ros_entry=name)
+        p.set_defaults(ros_entry=module)
 
     args, rest = parser.parse_known_args(argv)
     if getattr(args, "ros_entry", None):

@@ -435,6 +435,33 @@ def test_scene_reload_keeps_serving_until_the_new_scene_is_ready(ros, tmp_path, 
     assert not future.result().success and str(scene_file) in future.result().message
 
 
+def test_secant_force_steps_are_bounded_and_head_for_the_target():
+    from deformus_ros.force_servo import next_depth_mm
+    assert next_depth_mm([(0.0, 0.0)], 2.0, 1.0, 1.5) == 1.0  # first move: one step deeper
+    assert next_depth_mm([(0.0, 0.0), (1.0, 0.0)], 2.0, 1.0, 1.5) == 2.0  # no contact yet: deeper still
+    assert next_depth_mm([(1.0, 0.5), (2.0, 1.0)], 2.0, 1.0, 1.5) == 3.5  # secant: 4 mm, capped at 1.5
+    assert next_depth_mm([(3.0, 1.5), (4.0, 2.5)], 2.0, 1.0, 1.5) == pytest.approx(3.5)  # overshoot: back
+
+
+def test_closed_loop_reaches_2_n_through_the_node_topics_only(ros, scene_path):
+    """A robot's force loop: poses out on /probe/pose, /probe/wrench in, until the probe presses 2 N."""
+    from deformus_ros.force_servo import ForceServo
+    from deformus_ros.pipeline import Simulator
+    node = DeformusNode(simulator_factory=Simulator, context=ros.ctx, parameter_overrides=[
+        Parameter("preset", value="preview"), Parameter("markers", value=False),
+        Parameter("scene_overrides", value=["mesh.level=coarse"])])
+    ros.node = node
+    ros.executor.add_node(node)
+    wait_for(lambda: node.state != "starting", timeout=300, what="the simulator to build")
+    servo = ForceServo(ros.probe)
+    assert servo.wait_for_node(10)
+    result = servo.run(2.0, tolerance_n=0.05, max_steps=10)
+    assert result.reached, result.steps
+    assert abs(result.force_n - 2.0) <= 0.05 and 1.0 < result.depth_mm < 6.0
+    forces = [f for _, f in result.steps]
+    assert forces[0] == 0.0 and len(forces) <= 8
+
+
 class PipelineRecorder:
     """The real pipeline (preview preset), keeping every envelope it rendered."""
 
