@@ -106,6 +106,12 @@ PARAMETERS = {
                                               "flush period", _D, read_only=False, low=0.05, high=3600.0)),
     "markers": (True, _descriptor("publish the probe and deformed-vessel markers", _B, read_only=False)),
     "pipeline": (True, _descriptor("two stages: the next pose's mechanics overlaps this pose's imaging", _B)),
+    "live_view": (False, _descriptor("serve image, markers and wrench to Foxglove over a WebSocket (no ROS "
+                                     "needed on the viewer's side; needs foxglove-sdk)", _B)),
+    "live_view_host": ("127.0.0.1", _descriptor("address the live view listens on (localhost only by default)",
+                                                _S)),
+    "live_view_port": (8765, _descriptor("port of the live view (0 = any free port, see the start-up log)", _I,
+                                         low=0, high=65535)),
 }
 OUTPUT_TOPICS = {"image_topic": Image, "marker_topic": MarkerArray, "wrench_topic": WrenchStamped,
                  "diagnostics_topic": DiagnosticArray}
@@ -180,6 +186,7 @@ class DeformusNode(Node):
         self._period_counts: dict = {}
         self._period_start = time.monotonic()
 
+        self.live_view = self._start_live_view(p) if p["live_view"] else None
         self.recorder = None
         if p["record"]:
             try:
@@ -209,7 +216,9 @@ class DeformusNode(Node):
             f"mode {self.mode}, scene {scene.name} ({scene.source}, {scene.content_hash}); expected "
             f"{self._expected_rate(preset)}; poses from {p['pose_topic']} in frame {p['tracker_frame']!r} "
             f"or {p['phantom_frame']!r}, images on {self._topics['image_topic']}, wrench on "
-            f"{self._topics['wrench_topic']}" + (f", recording to {p['record']}" if self.recorder else ""))
+            f"{self._topics['wrench_topic']}" + (f", recording to {p['record']}" if self.recorder else "")
+            + (f", live view on {self.live_view.url} (Foxglove: Open connection -> Foxglove WebSocket)"
+               if self.live_view else ""))
 
     # ----------------------------------------------------------------------------------------- set-up
     def _declare(self, name: str, default, descriptor: ParameterDescriptor):
@@ -263,6 +272,17 @@ class DeformusNode(Node):
             return transform_from_values(values, "parameter tracker_to_phantom")
         except PoseError as e:
             raise ValueError(str(e)) from None
+
+    def _start_live_view(self, p: dict):
+        try:
+            from .live_view import LiveView
+        except ImportError as e:
+            raise ValueError(f"parameter live_view: needs the Foxglove SDK (pip install foxglove-sdk): {e}") from None
+        try:
+            return LiveView(p["live_view_host"], p["live_view_port"], p["image_frame"], p["phantom_frame"])
+        except (RuntimeError, OSError, ValueError) as e:
+            raise ValueError(f"parameter live_view_port: cannot serve on {p['live_view_host']}:"
+                             f"{p['live_view_port']}: {e}") from None
 
     def _preset_for(self, parameter: str, scene: Scene) -> str:
         return parameter or ("preview" if self.mode == "realtime" else scene.acquisition.preset)
@@ -441,6 +461,8 @@ class DeformusNode(Node):
         self._publish(pubs["wrench_topic"], wrench)
         if markers is not None:
             self._publish(pubs["marker_topic"], markers)
+        if self.live_view is not None:
+            self.live_view.publish(settings["scene"], frame, job.stamp_ns)
         preparation = {k: v for k, v in frame.stage_seconds.items() if k in PREPARATION_STAGES}
         values = self._frame_values(frame, compute_s, job, settings)
         with self._lock:
@@ -587,6 +609,9 @@ class DeformusNode(Node):
         if self.recorder is not None and not self.recorder.closed:
             self._publish_diagnostics(self.diagnostics())
             self.recorder.close()
+        if self.live_view is not None:
+            self.live_view.close()
+            self.live_view = None
 
     def destroy_node(self):
         self.close()

@@ -462,6 +462,75 @@ def test_closed_loop_reaches_2_n_through_the_node_topics_only(ros, scene_path):
     assert forces[0] == 0.0 and len(forces) <= 8
 
 
+class WebSocketClient:
+    """The least of a WebSocket client (RFC 6455) that a Foxglove server talks to."""
+
+    def __init__(self, port: int, subprotocol: str = "foxglove.sdk.v1"):
+        import base64
+        import socket
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=10)
+        key = base64.b64encode(os.urandom(16)).decode()
+        self.sock.sendall((f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
+                           f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+                           f"Sec-WebSocket-Protocol: {subprotocol}\r\n\r\n").encode())
+        self.buffer = b""
+        while b"\r\n\r\n" not in self.buffer:
+            self.buffer += self.sock.recv(4096)
+        head, self.buffer = self.buffer.split(b"\r\n\r\n", 1)
+        assert head.startswith(b"HTTP/1.1 101"), head
+
+    def _read(self, n: int) -> bytes:
+        while len(self.buffer) < n:
+            chunk = self.sock.recv(65536)
+            assert chunk, "connection closed"
+            self.buffer += chunk
+        out, self.buffer = self.buffer[:n], self.buffer[n:]
+        return out
+
+    def receive(self) -> tuple[int, bytes]:
+        """(opcode, payload) of the next frame (server frames are not masked, not fragmented here)."""
+        b0, b1 = self._read(2)
+        n = b1 & 0x7F
+        if n == 126:
+            n = int.from_bytes(self._read(2), "big")
+        elif n == 127:
+            n = int.from_bytes(self._read(8), "big")
+        return b0 & 0x0F, self._read(n)
+
+    def send_text(self, text: str) -> None:
+        data, mask = text.encode(), os.urandom(4)
+        header = bytes([0x81]) + (bytes([0x80 | len(data)]) if len(data) < 126
+                                  else bytes([0x80 | 126]) + len(data).to_bytes(2, "big"))
+        self.sock.sendall(header + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(data)))
+
+
+def test_live_view_serves_an_image_to_a_websocket_client(ros):
+    node = ros.start(live_view=True, live_view_port=0)
+    assert node.live_view.url.startswith("ws://127.0.0.1:")
+    client = WebSocketClient(node.live_view.port)
+    channels, deadline = {}, time.monotonic() + 10
+    while "/us/bmode" not in channels and time.monotonic() < deadline:
+        opcode, payload = client.receive()
+        if opcode == 1:  # JSON: serverInfo, advertise
+            msg = json.loads(payload)
+            if msg.get("op") == "advertise":
+                channels.update({c["topic"]: c for c in msg["channels"]})
+    assert {"/us/bmode", "/us/markers", "/probe/wrench"} <= set(channels)
+    assert channels["/us/bmode"]["schemaName"] == "foxglove.RawImage"
+    client.send_text(json.dumps({"op": "subscribe", "subscriptions": [
+        {"id": 7, "channelId": channels["/us/bmode"]["id"]}]}))
+    time.sleep(0.3)  # the subscription reaches the server
+    ros.send(1_500_000_000, position=(0.0, 0.0, -0.002))
+    wait_for(lambda: ros.images)
+    while True:
+        opcode, payload = client.receive()
+        if opcode == 2 and payload[0] == 1:  # binary message data: op, subscription id, log time, message
+            assert int.from_bytes(payload[1:5], "little") == 7
+            assert int.from_bytes(payload[5:13], "little") == 1_500_000_000
+            assert len(payload) > 13 + 20 * 30 and bytes(image_array(ros.images[0])) in payload
+            break
+
+
 class PipelineRecorder:
     """The real pipeline (preview preset), keeping every envelope it rendered."""
 
