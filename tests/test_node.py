@@ -40,9 +40,11 @@ class FakeSimulator:
     """deform/render whose frame depends on every pose value, so an unchecked NaN would show in the envelope.
     `gate`/`delay_s` hold the mechanics stage."""
 
-    def __init__(self, scene=None, preset=None, gate: threading.Event | None = None, delay_s: float = 0.0):
+    def __init__(self, scene=None, preset=None, gate: threading.Event | None = None, delay_s: float = 0.0,
+                 extra_stages: dict | None = None):
         self.scene, self.preset = scene, preset
         self.gate, self.delay_s, self.envelopes = gate, delay_s, []
+        self.extra_stages = extra_stages or {}
         self.x_m = (np.arange(30) + 0.5) * 1e-3 - 15e-3
         self.z_m = (np.arange(20) + 0.5) * 1e-3
 
@@ -63,7 +65,7 @@ class FakeSimulator:
         touching = depth > 0
         return SimpleNamespace(
             bmode=bmode, envelope=envelope, x_m=self.x_m, z_m=self.z_m, stages=("backprojection", "imaging"),
-            stage_seconds={"backprojection": 1e-4, "imaging": 2e-3, "imaging.das": 1e-3},
+            stage_seconds={"backprojection": 1e-4, **self.extra_stages, "imaging": 2e-3, "imaging.das": 1e-3},
             indentation_m=depth, contact_force_n=np.array([0.01, 0.0, -40.0 * depth]) if touching else None,
             contact_torque_n_m=np.array([0.0, 0.002, 0.0]) if touching else None,
             contact_area_m2=1e-4 if touching else 0.0, max_displacement_m=depth, pose=pose,
@@ -268,6 +270,33 @@ def test_levels_describe_the_current_period_and_rejection_logs_are_throttled(ros
     err = capfd.readouterr().err
     assert err.count("pose rejected (frame_id)") == 1
     assert "39 more poses rejected (frame_id) in the last 0.3 s" in err
+
+
+def test_a_stalled_mechanics_stage_is_reported_while_it_lasts(ros):
+    gate = threading.Event()
+    node = ros.start(FakeSimulator(gate=gate, extra_stages={"contact_prepare": 2.5}))
+    ros.send(1)
+    wait_for(lambda: "mechanics busy" in ros.level_and_message()[1], timeout=5, what="the stall to show")
+    assert ros.level_and_message()[0] == DiagnosticStatus.WARN
+    assert float(ros.status()["mechanics_busy_s"]) > 2.0
+    gate.set()
+    wait_for(lambda: ros.images)
+    assert node.wait_idle(5)
+    assert ros.status()["last_preparation"] == "contact_prepare 2.50 s"
+    assert "mechanics busy" not in ros.level_and_message()[1]
+
+
+def test_replay_reports_what_the_node_would_refuse():
+    from deformus_ros.recording import RecordedMessage
+    from deformus_ros.replay import would_be_rejected
+    stamps, frames = (10, 30, 20, 40), ("tracker", "tracker", "tracker", "map")
+    poses = [RecordedMessage("/probe/pose", i, pose_message(s, f, (0.0, 0.0, -0.001), DOWN))
+             for i, (s, f) in enumerate(zip(stamps, frames))]
+    lines = would_be_rejected(poses, {}, restamp=False)
+    assert lines[0].startswith("1 of 4 poses would be rejected (frame_id)")
+    assert lines[1].startswith("1 of 4 poses would be rejected (stamp_backwards); first: message 2: header.stamp")
+    assert lines[2] == "stamps go backwards: use --restamp"
+    assert would_be_rejected(poses, {"tracker_frame": "map", "phantom_frame": "tracker"}, restamp=True) == []
 
 
 def test_a_simulator_that_cannot_be_built_is_an_error(ros):
