@@ -8,6 +8,7 @@ reload service, the diagnostics and the logs.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import difflib
 import importlib
@@ -152,7 +153,7 @@ class DeformusNode(Node):
         self.mode = p["mode"]
         base = self._build_scene(p["scene"], p["scene_overrides"], {})
         self._scene_values: dict[str, object] = {}  # scene-value parameters the user set
-        self._geometry_thread: int | None = None  # the thread writing image.* now
+        self._internal_writer: int | None = None  # the thread writing node-owned parameter values now
         self._declare_scene_values(base)
         self._check_unknown_overrides()
         scene = self._build_scene(p["scene"], p["scene_overrides"], self._scene_values) if self._scene_values else base
@@ -174,6 +175,8 @@ class DeformusNode(Node):
         self._publishers_by_name = {name: self._make_publisher(name, p[name]) for name in OUTPUT_TOPICS}
 
         self._lock = threading.Lock()
+        self._internal_lock = threading.Lock()
+        self._last_parameter_change = ""
         self._problems: dict[str, str] = {}  # reason (or 'failed') -> latest message
         self._logged: set[str] = set()  # reasons already logged this period
         self._suppressed: dict[str, int] = {}  # reason -> rejections not logged this period
@@ -249,10 +252,24 @@ class DeformusNode(Node):
         if overridden:
             self._scene_values[name] = value
 
+    def _show_scene_values(self, scene: Scene) -> None:
+        """Scene-value parameters the user did not set show the serving scene's values (after a reload)."""
+        resolved = json.loads(scene.resolved)
+        current = {name: float(resolved[section][key]) for name, (section, key) in SCENE_VALUES.items()
+                   if key in resolved.get(section, {})}
+        current.update({f"effects.{effect}": choice for effect, choice in scene.effects.items()})
+        stale = [Parameter(name, value=value) for name, value in current.items()
+                 if name not in self._scene_values and self.has_parameter(name)
+                 and self.get_parameter(name).value != value]
+        if stale:
+            with self._internal_writes():
+                self.set_parameters(stale)
+
     def _check_unknown_overrides(self) -> None:
         """rclpy ignores an override of a parameter that is never declared: a typo would go unnoticed."""
         declared = set(self._parameters)
-        unknown = sorted(n for n in self._parameter_overrides if n not in declared and not n.startswith("qos_overrides."))
+        unknown = sorted(n for n in self._parameter_overrides
+                         if n not in declared and not n.startswith("qos_overrides."))
         if unknown:
             hints = [f"{n!r}" + (f" (did you mean {close[0]!r}?)" if (close := difflib.get_close_matches(
                 n, declared, 1)) else "") for n in unknown]
@@ -305,7 +322,7 @@ class DeformusNode(Node):
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """Validate every change first; apply them only if all are valid."""
         values = {p.name: p.value for p in params}
-        if self._geometry_thread == threading.get_ident():
+        if self._internal_writer == threading.get_ident():
             return SetParametersResult(successful=True)
         if any(name.startswith("image.") for name in values):
             return SetParametersResult(successful=False, reason="image.* describe the published images: read-only")
@@ -349,6 +366,16 @@ class DeformusNode(Node):
         self._note_parameter_change(values)
         return SetParametersResult(successful=True)
 
+    @contextlib.contextmanager
+    def _internal_writes(self):
+        """Parameter writes by the node itself (this thread, while inside) skip validation and bookkeeping."""
+        with self._internal_lock:
+            self._internal_writer = threading.get_ident()
+            try:
+                yield
+            finally:
+                self._internal_writer = None
+
     def _rename_topic(self, name: str, topic: str) -> None:
         new = self._make_publisher(name, topic)
         with self._pub_lock:
@@ -362,7 +389,7 @@ class DeformusNode(Node):
     def _note_parameter_change(self, values: dict) -> None:
         text = ", ".join(f"{k}={v!r}" for k, v in values.items())
         self._parameter_changes += 1
-        self._problems["parameters"] = text
+        self._last_parameter_change = text
         self.get_logger().info(f"parameters changed: {text} (from the next frame)")
         if self.recorder is not None:
             self.recorder.add_metadata(f"parameter_change.{self._parameter_changes}", {
@@ -428,6 +455,7 @@ class DeformusNode(Node):
         scene = settings["scene"]
         with self._accept_lock:
             self._acceptance.scene = scene
+        self._show_scene_values(scene)
         prepared = ", ".join(f"{k} {v:.2f} s" for k, v in seconds.items())
         self.get_logger().info(f"simulator ready: preset {settings['preset']}, scene {scene.name} "
                                f"({scene.content_hash})" + (f"; prepared: {prepared}" if prepared else ""))
@@ -450,25 +478,24 @@ class DeformusNode(Node):
         wrench = wrench_message(frame, job.context, self._frames["image"])
         markers = frame_markers(settings["scene"], frame, job.context, self._frames["phantom"]) \
             if self._markers_on else None
-        with self._pub_lock:
-            topics, pubs = dict(self._topics), dict(self._publishers_by_name)
-        if self.recorder is not None:  # before publishing: what anyone received is on disk
-            self._record(topics["image_topic"], image)
-            self._record(topics["wrench_topic"], wrench)
-            if markers is not None:
-                self._record(topics["marker_topic"], markers)
-        self._publish(pubs["image_topic"], image)
-        self._publish(pubs["wrench_topic"], wrench)
-        if markers is not None:
-            self._publish(pubs["marker_topic"], markers)
-        if self.live_view is not None:
-            self.live_view.publish(settings["scene"], frame, job.stamp_ns)
         preparation = {k: v for k, v in frame.stage_seconds.items() if k in PREPARATION_STAGES}
         values = self._frame_values(frame, compute_s, job, settings)
-        with self._lock:
+        with self._lock:  # before publishing: a subscriber that got the image finds its diagnostics
             self._last_frame = values
             if preparation:
                 self._last_preparation = ", ".join(f"{k} {v:.2f} s" for k, v in preparation.items())
+        with self._pub_lock:  # a renamed topic's old publisher is destroyed only outside this lock
+            if self.recorder is not None:  # before publishing: what anyone received is on disk
+                self._record(self._topics["image_topic"], image)
+                self._record(self._topics["wrench_topic"], wrench)
+                if markers is not None:
+                    self._record(self._topics["marker_topic"], markers)
+            self._publish(self._publishers_by_name["image_topic"], image)
+            self._publish(self._publishers_by_name["wrench_topic"], wrench)
+            if markers is not None:
+                self._publish(self._publishers_by_name["marker_topic"], markers)
+        if self.live_view is not None:
+            self.live_view.publish(settings["scene"], frame, job.stamp_ns)
         if preparation:
             self.get_logger().info(f"the frame at stamp {job.stamp_ns * 1e-9:.3f} s prepared the mechanics "
                                    f"first ({self._last_preparation})")
@@ -479,16 +506,13 @@ class DeformusNode(Node):
                "image.pixel_spacing_m": "[lateral, depth] distance between pixel centres, metres",
                "image.origin_m": f"[x, z] of the centre of pixel (row 0, column 0) in {self._frames['image']}, "
                                  "metres; x grows with the column, z (depth) with the row"}
-        self._geometry_thread = threading.get_ident()  # written only here; requests from outside are refused
-        try:
+        with self._internal_writes():  # requests from outside are refused
             for name, value in geometry.items():
                 if self.has_parameter(name):  # a reloaded scene with another crop or pixel size
                     self.set_parameters([Parameter(name, value=value)])
                 else:
                     kind = _I if isinstance(value, int) else _DA
                     self.declare_parameter(name, value, ParameterDescriptor(description=doc[name], type=kind))
-        finally:
-            self._geometry_thread = None
         self._geometry = geometry
         if self.recorder is not None:
             self.recorder.add_metadata("image_geometry", {**geometry, "frame_id": self._frames["image"]})
@@ -558,8 +582,8 @@ class DeformusNode(Node):
         if preparation:
             values["last_preparation"] = preparation
         values["parameter_changes"] = str(self._parameter_changes)
-        if "parameters" in problems:
-            values["last_parameter_change"] = problems["parameters"]
+        if self._last_parameter_change:
+            values["last_parameter_change"] = self._last_parameter_change
         values.update(frame_values)
         if self._geometry is not None:
             values.update(geometry_values(self._geometry))
@@ -572,10 +596,9 @@ class DeformusNode(Node):
 
     def _publish_diagnostics(self, msg: DiagnosticArray) -> None:
         with self._pub_lock:
-            topic, pub = self._topics["diagnostics_topic"], self._publishers_by_name["diagnostics_topic"]
-        if self.recorder is not None:
-            self._record(topic, msg)
-        self._publish(pub, msg)
+            if self.recorder is not None:
+                self._record(self._topics["diagnostics_topic"], msg)
+            self._publish(self._publishers_by_name["diagnostics_topic"], msg)
 
     def _publish(self, publisher, msg) -> None:
         try:
@@ -597,7 +620,8 @@ class DeformusNode(Node):
     # ----------------------------------------------------------------------------------------- shutdown
     def summary(self) -> str:
         counts = self._scheduler.snapshot()["counts"]
-        rejected = ", ".join(f"{k.split('.', 1)[1]} {n}" for k, n in sorted(counts.items()) if k.startswith("rejected."))
+        rejected = ", ".join(f"{k.split('.', 1)[1]} {n}" for k, n in sorted(counts.items())
+                             if k.startswith("rejected."))
         return (f"{self._received} poses received, {counts.get('published', 0)} frames published, "
                 f"{counts.get('dropped', 0)} dropped, {counts.get('rejected', 0)} rejected"
                 + (f" ({rejected})" if rejected else "") + f", {counts.get('failed', 0)} failed")
@@ -652,8 +676,9 @@ def main(argv: list[str] | None = None) -> int:
             pass
         finally:
             executor.remove_node(node)
-            node.destroy_node()
+            node.close()  # the frame in flight is finished and recorded first
             node.get_logger().info(f"stopped: {node.summary()}")
+            node.destroy_node()
         return 0
     finally:
         rclpy.try_shutdown()

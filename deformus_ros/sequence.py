@@ -7,7 +7,10 @@ and the live node accept and refuse the same poses. The recording has the node's
 """
 from __future__ import annotations
 
+import contextlib
+import signal
 import sys
+import threading
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,7 +51,7 @@ def simulate_sequence(scene: Scene, poses: list[StampedPose], out_mcap: str | Pa
     diagnostics message per pose; it is closed (valid) even when the loop is interrupted (Ctrl-C sets
     `interrupted` and returns what was simulated).
     """
-    from .outputs import frame_title, save_gif, save_png
+    from .outputs import save_gif
     simulator = simulator or Simulator(scene, preset)
     result = SequenceResult(warm_up_seconds=simulator.prepare())
     acceptance = PoseAcceptance(scene, TRACKER_FRAME, PHANTOM_FRAME)
@@ -56,30 +59,10 @@ def simulate_sequence(scene: Scene, poses: list[StampedPose], out_mcap: str | Pa
     if png_dir is not None:
         Path(png_dir).mkdir(parents=True, exist_ok=True)
     try:
-        for index, stamped in enumerate(poses):
-            if recorder is not None:
-                recorder.write_pose(stamped)
-            try:
-                pose = acceptance.accept(stamped.stamp_ns, stamped.frame_id, stamped.position_m,
-                                         stamped.orientation_wxyz, stamped.source)
-                frame = simulator.simulate(pose)
-            except PoseError as e:
-                reason = e.reason if isinstance(e, PoseRejected) else "simulator"
-                result.reasons[reason] += 1
-                result.rejected.append(f"{stamped.source}: {e}" if reason == "simulator" else str(e))
-                if recorder is not None:
-                    recorder.write_rejection(stamped, f"{reason}: {e}", result.reasons)
-                continue
-            result.frames.append(frame)
-            result.stamps_ns.append(stamped.stamp_ns)
-            result.indices.append(index)
-            if recorder is not None:
-                recorder.write_frame(stamped, frame, result.reasons)
-            if png_dir is not None:
-                save_png(Path(png_dir) / f"frame_{index:04d}.png", frame, frame_title(index, frame))
-            if progress:
-                _progress(index + 1, len(poses), frame)
-    except KeyboardInterrupt:
+        with _stop_request() as stop:
+            result.interrupted = _simulate_poses(poses, acceptance, simulator, recorder, result, png_dir,
+                                                 progress, stop)
+    except KeyboardInterrupt:  # a second Ctrl-C, or one outside the loop
         result.interrupted = True
     finally:
         if progress:
@@ -89,6 +72,58 @@ def simulate_sequence(scene: Scene, poses: list[StampedPose], out_mcap: str | Pa
     if gif is not None and result.frames:
         save_gif(gif, result.frames)
     return result
+
+
+@contextlib.contextmanager
+def _stop_request():
+    """A first Ctrl-C (SIGINT) asks to stop after the frame in flight - raised inside a numba kernel or the
+    FEM solver it could surface as another error - and a second one interrupts at once."""
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def on_sigint(signum, frame):
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        yield stop
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _simulate_poses(poses, acceptance, simulator, recorder, result, png_dir, progress, stop) -> bool:
+    """The loop of `simulate_sequence`; True when it stopped early on request."""
+    from .outputs import frame_title, save_png
+    for index, stamped in enumerate(poses):
+        if stop.is_set():
+            return True
+        if recorder is not None:
+            recorder.write_pose(stamped)
+        try:
+            pose = acceptance.accept(stamped.stamp_ns, stamped.frame_id, stamped.position_m,
+                                     stamped.orientation_wxyz, stamped.source)
+            frame = simulator.simulate(pose)
+        except PoseError as e:
+            reason = e.reason if isinstance(e, PoseRejected) else "simulator"
+            result.reasons[reason] += 1
+            result.rejected.append(f"{stamped.source}: {e}" if reason == "simulator" else str(e))
+            if recorder is not None:
+                recorder.write_rejection(stamped, f"{reason}: {e}", result.reasons)
+            continue
+        result.frames.append(frame)
+        result.stamps_ns.append(stamped.stamp_ns)
+        result.indices.append(index)
+        if recorder is not None:
+            recorder.write_frame(stamped, frame, result.reasons)
+        if png_dir is not None:
+            save_png(Path(png_dir) / f"frame_{index:04d}.png", frame, frame_title(index, frame))
+        if progress:
+            _progress(index + 1, len(poses), frame)
+    return False
 
 
 def _progress(done: int, total: int, frame: Frame) -> None:
@@ -123,7 +158,8 @@ class _SequenceRecorder:
         stamp = stamped.stamp_ns
         self._recorder.write(IMAGE_TOPIC, image_message(frame, stamp, IMAGE_FRAME), stamp)
         self._recorder.write(WRENCH_TOPIC, wrench_message(frame, stamp, IMAGE_FRAME), stamp)
-        self._recorder.write(MARKER_TOPIC, frame_markers(self._scene, frame, stamp_message(stamp), PHANTOM_FRAME), stamp)
+        markers = frame_markers(self._scene, frame, stamp_message(stamp), PHANTOM_FRAME)
+        self._recorder.write(MARKER_TOPIC, markers, stamp)
         self._write_diagnostics(stamp, frame, reasons, "")
 
     def write_rejection(self, stamped: StampedPose, problem: str, reasons: Counter) -> None:

@@ -149,6 +149,7 @@ def test_image_wrench_and_markers_have_the_pose_stamp_frames_and_pixel_geometry(
     assert ros.presets == ["preview"]  # realtime mode defaults to the preview preset
     ros.send(1_234_567_891, position=(0.007, 0.0, -0.002))
     wait_for(lambda: ros.images and ros.markers and ros.wrenches, what="an image, markers and a wrench")
+    assert node.wait_idle(5)
     img = ros.images[0]
     assert stamp_to_ns(img.header.stamp) == 1_234_567_891
     assert (img.header.frame_id, img.encoding, img.height, img.width, img.step) == ("us_probe", "mono8", 20, 30, 30)
