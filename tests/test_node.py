@@ -348,6 +348,12 @@ def test_a_bad_record_path_or_a_typo_is_an_error_naming_the_parameter(ros, tmp_p
                      parameter_overrides=[Parameter("presett", value="fast")])
 
 
+def test_the_console_script_exits_2_for_a_misspelt_parameter(tmp_path):
+    run = subprocess.run([str(Path(sys.executable).parent / "deformus_node"), "--ros-args", "-p", "presett:=fast"],
+                         env=_ros_env(tmp_path), capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and "unknown parameter 'presett' (did you mean 'preset'?)" in run.stderr
+
+
 def test_every_parameter_can_be_listed_and_read_in_one_request_from_another_node(ros):
     from rclpy.parameter_client import AsyncParameterClient
     node = ros.start()
@@ -416,7 +422,11 @@ def test_runtime_parameters_are_validated_and_apply_from_the_next_frame(ros, tmp
     wait_for(lambda: ros.image_sub.get_publisher_count() == 0)
     ros.send(5)
     wait_for(lambda: renamed, what="an image on the renamed topic")
-    assert ros.status()["parameter_changes"] == "5"
+    before = len(ros.diagnostics)
+    assert set_(diagnostics_period_s=0.1)[0].successful  # from 1 s
+    time.sleep(1.0)
+    assert len(ros.diagnostics) - before >= 5
+    assert ros.status()["parameter_changes"] == "6"
     node.destroy_node()
     ros.node = None
     rec = read_recording(out)
