@@ -170,3 +170,21 @@ def test_message_definition_is_the_msg_file_with_dependencies_once():
     assert text.startswith("# This message contains an uncompressed image")
     assert text.count("MSG: std_msgs/Header") == 1 and text.count("MSG: builtin_interfaces/Time") == 1
     assert "=" * 80 + "\nMSG: std_msgs/Header\n" in text
+
+
+def test_probe_wrench_is_the_tissue_reaction_in_the_probe_frame():
+    from deformus_ros.pose import tilted_pose_mm
+    from deformus_ros.recording import probe_wrench, wrench_message
+    pose = tilted_pose_mm((0.0, 0.0, -2.0), tilt_about_elevation_deg=30.0, yaw_deg=10.0)
+    push = np.array([0.3, -0.1, -2.0])  # the probe on the tissue, phantom frame: mostly down
+    torque = np.array([0.001, 0.004, -0.0005])
+    frame = SimpleNamespace(pose=pose, contact_force_n=push, contact_torque_n_m=torque)
+    force_probe, torque_probe = probe_wrench(frame)
+    np.testing.assert_allclose(pose.rotation @ force_probe, -push, atol=1e-15)  # back in the phantom frame
+    np.testing.assert_allclose(pose.rotation @ torque_probe, -torque, atol=1e-15)
+    assert force_probe[2] < 0  # pushed back against the beam
+    msg = wrench_message(frame, 123, "us_probe")
+    assert (msg.header.frame_id, msg.header.stamp.nanosec) == ("us_probe", 123)
+    assert msg.wrench.force.z == force_probe[2] and msg.wrench.torque.y == torque_probe[1]
+    out_of_contact = probe_wrench(SimpleNamespace(pose=pose, contact_force_n=None, contact_torque_n_m=None))
+    assert all(np.array_equal(v, np.zeros(3)) for v in out_of_contact)
