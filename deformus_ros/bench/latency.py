@@ -64,7 +64,8 @@ def run(quick: bool = False, seconds: float | None = None, simulator: str = "def
     tracker.create_subscription(Image, "/us/bmode",
                                 lambda m: arrivals.append((stamp_to_ns(m.header.stamp), time.time_ns())), qos)
     tracker.create_subscription(DiagnosticArray, "/diagnostics",
-                                lambda m: diagnostics.append({kv.key: kv.value for kv in m.status[0].values}), 100)
+                                lambda m: diagnostics.append({**{kv.key: kv.value for kv in m.status[0].values},
+                                                              "message": m.status[0].message}), 100)
     pub = tracker.create_publisher(PoseStamped, "/probe/pose", qos)
     executor.add_node(tracker)
 
@@ -78,7 +79,7 @@ def run(quick: bool = False, seconds: float | None = None, simulator: str = "def
         if not spin_until(lambda: diagnostics and diagnostics[-1].get("state") != "starting", startup_timeout_s):
             raise RuntimeError(f"the node did not get ready (see {log_dir}/node.log)")
         if diagnostics[-1]["state"] == "failed":
-            raise RuntimeError(f"the simulator failed to build: {diagnostics[-1].get('last_problem')}")
+            raise RuntimeError(f"the simulator failed to build: {diagnostics[-1]['message']}")
 
         def pose(t_s):  # a slow sweep with 0-3 mm of indentation, as a hand would scan
             x_mm = 8.0 * np.sin(2 * np.pi * t_s / 6.0)
