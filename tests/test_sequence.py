@@ -150,3 +150,21 @@ def test_cli_simulate_ctrl_c_ends_with_a_summary_and_a_valid_mcap(tmp_path, scen
     assert "Traceback" not in stderr and "interrupted" in stdout
     rec = read_recording(out)
     assert not rec.truncated and 0 < len([m for m in rec.messages if m.topic == "/us/bmode"]) < 3000
+
+
+def test_demo_reports_a_frame_it_could_not_simulate_and_exits_2(tmp_path, monkeypatch, capsys):
+    from deformus_ros import cli, trajectory
+    real = trajectory.paper_indentation_sequence
+
+    def with_a_bad_frame(scene, frames):
+        poses = real(scene, frames=frames)
+        bad = poses[1]
+        return [poses[0], StampedPose(bad.stamp_ns, bad.frame_id, bad.position_m, (0.0, 0.0, 0.0, 0.0),
+                                      bad.source)]
+
+    monkeypatch.setattr(trajectory, "paper_indentation_sequence", with_a_bad_frame)
+    assert cli.main(["demo", "--out", str(tmp_path), "--preset", "preview", "--frames", "2"]) == 2
+    out, err = capsys.readouterr()
+    assert "deformus demo: frame refused: demo frame 1.orientation" in err
+    assert "1 of 2 poses simulated, 1 rejected (orientation 1)" in out
+    assert (tmp_path / "contact_sheet.png").is_file()
