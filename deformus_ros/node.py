@@ -441,13 +441,14 @@ class DeformusNode(Node):
         if first:
             self.get_logger().warning(f"pose rejected ({reason}): {text}")
 
-    def _on_failed(self, message: str, trace: str) -> None:
+    def _on_failed(self, kind: str, message: str, trace: str) -> None:
+        key = "build" if kind == "build" else "failed"
         with self._lock:
-            self._problems["failed"] = message
-            first = "failed" not in self._logged
-            self._logged.add("failed")
+            self._problems[key] = message
+            first = key not in self._logged
+            self._logged.add(key)
             if not first:
-                self._suppressed["failed"] = self._suppressed.get("failed", 0) + 1
+                self._suppressed[key] = self._suppressed.get(key, 0) + 1
         if first:
             self.get_logger().error(f"{message}\n{trace}")
 
@@ -537,9 +538,10 @@ class DeformusNode(Node):
             self._logged = set()
             problems = dict(self._problems)
         for reason, n in sorted(suppressed.items()):
-            log = self.get_logger().error if reason == "failed" else self.get_logger().warning
-            log(f"{n} more {'frames failed' if reason == 'failed' else f'poses rejected ({reason})'} in the last "
-                f"{self._period_s:g} s; latest: {problems.get(reason, '')}")
+            what = {"failed": "frames failed", "build": "simulator builds failed"}.get(reason,
+                                                                                  f"poses rejected ({reason})")
+            log = self.get_logger().warning if reason not in ("failed", "build") else self.get_logger().error
+            log(f"{n} more {what} in the last {self._period_s:g} s; latest: {problems.get(reason, '')}")
         self._period_counts = self._scheduler.snapshot()["counts"]
         self._period_start = time.monotonic()
         if self.recorder is not None:

@@ -49,7 +49,7 @@ class Listener:
     """Callbacks, called from the scheduler's threads."""
     on_frame: Callable[[Job, Any, float, dict], None]  # (job, frame, compute seconds, simulator settings)
     on_rejected: Callable[[str, str], None]  # (reason, message) of a pose the simulator refused
-    on_failed: Callable[[str, str], None]  # (message, traceback) of a failed frame or simulator build
+    on_failed: Callable[[str, str, str], None]  # (kind 'frame' or 'build', message, traceback)
     on_ready: Callable[[dict, dict], None]  # (settings, prepare() seconds) when a simulator takes over
 
 
@@ -94,9 +94,10 @@ class FrameScheduler:
             prepare = getattr(simulator, "prepare", None)
             seconds = prepare() if callable(prepare) else {}
         except Exception as e:
-            self._listener.on_failed(f"simulator could not be built: {type(e).__name__}: {e}",
+            self._listener.on_failed("build", f"simulator could not be built: {type(e).__name__}: {e}",
                                      traceback.format_exc())
             with self._lock:
+                self.counts["build_failed"] += 1
                 self._building -= 1
                 if self._simulator is None and self._pending is None and not self._building:
                     self.state = "failed"
@@ -223,7 +224,7 @@ class FrameScheduler:
     def _fail(self, message: str, trace: str) -> None:
         with self._lock:
             self.counts["failed"] += 1
-        self._listener.on_failed(message, trace)
+        self._listener.on_failed("frame", message, trace)
 
     # ------------------------------------------------------------------------------------- status
     def snapshot(self) -> dict:
@@ -274,14 +275,16 @@ def period_status(state: str, now: dict, before: dict, period_s: float, mode: st
     """Diagnostic level and message for the last period, from counter snapshots `now` and `before`.
 
     OK while frames flow (realtime drops are the design: they appear as a rate, not a warning); WARN when
-    poses were rejected in the period or the mechanics stalled; ERROR when the simulator failed (could not
-    be built, or frames failed in the period). `problems` maps a reason to its latest message.
+    poses were rejected in the period, the mechanics stalled, or a new simulator (changed parameters or
+    scene) could not be built while the previous one keeps serving; ERROR when the simulator failed (none
+    could be built, or frames failed in the period). `problems` maps a rejection reason, `failed` (frames)
+    and `build` to the latest message.
     """
     delta = {k: now.get(k, 0) - before.get(k, 0) for k in set(now) | set(before)}
     rate = delta.get("published", 0) / period_s if period_s > 0 else 0.0
     parts = []
     if state == "failed":
-        return PeriodStatus("ERROR", problems.get("failed", "the simulator could not be built"))
+        return PeriodStatus("ERROR", problems.get("build", "the simulator could not be built"))
     if delta.get("failed"):
         parts.append(f"{delta['failed']} frames failed: {problems.get('failed', '')}".rstrip(": "))
         level = "ERROR"
@@ -292,6 +295,9 @@ def period_status(state: str, now: dict, before: dict, period_s: float, mode: st
         parts.append(f"{n} rejected ({reason}): {problems.get(reason, '')}".rstrip(": "))
     if rejected and level == "OK":
         level = "WARN"
+    if delta.get("build_failed"):
+        parts.append(f"{problems.get('build', 'rebuilding the simulator failed')}; the previous one keeps serving")
+        level = "ERROR" if level == "ERROR" else "WARN"
     if mechanics_busy_s is not None and mechanics_busy_s > stall_after_s:
         parts.append(f"mechanics busy for {mechanics_busy_s:.1f} s (preparing contact in a new area?)")
         level = "ERROR" if level == "ERROR" else "WARN"

@@ -193,7 +193,7 @@ def test_image_wrench_and_markers_have_the_pose_stamp_frames_and_pixel_geometry(
     (dict(frame_id="map"), "frame_id"),
 ])
 def test_bad_pose_is_rejected_counted_and_node_keeps_running(ros, bad, reason):
-    ros.start()
+    ros.start(diagnostics_period_s=60.0)  # one diagnostics period covers the test
     ros.send(10, **bad)
     wait_for(lambda: ros.status()["poses_rejected"] == "1", what="the rejection")
     assert ros.status()[f"rejected.{reason}"] == "1"
@@ -205,7 +205,7 @@ def test_bad_pose_is_rejected_counted_and_node_keeps_running(ros, bad, reason):
 
 
 def test_stamp_going_backwards_is_rejected(ros):
-    ros.start(mode="replay")
+    ros.start(mode="replay", diagnostics_period_s=60.0)
     for stamp in (100, 300, 200, 400):
         ros.send(stamp)
     wait_for(lambda: len(ros.images) == 3)
@@ -225,7 +225,7 @@ def test_poses_in_the_phantom_frame_are_not_transformed(ros):
 
 def test_realtime_answers_while_computing_and_drops_all_but_newest(ros):
     gate = threading.Event()
-    node = ros.start(FakeSimulator(gate=gate))
+    node = ros.start(FakeSimulator(gate=gate), diagnostics_period_s=60.0)  # one period covers the test
     ros.send(1)
     wait_for(lambda: node._scheduler.snapshot()["mechanics_busy_s"] is not None, what="the first frame to start")
     for i in range(1000):  # a burst well within one second
@@ -255,22 +255,25 @@ def test_replay_mode_simulates_every_pose_in_order(ros):
 
 
 def test_levels_describe_the_current_period_and_rejection_logs_are_throttled(ros, capfd):
-    node = ros.start(mode="replay", diagnostics_period_s=0.3)
+    import re
+    node = ros.start(mode="replay", diagnostics_period_s=0.5)
     capfd.readouterr()
     for k in range(40):
         ros.send(10 + k, frame_id="map")
     wait_for(lambda: ros.status().get("rejected.frame_id") == "40", what="40 rejections")
     level, message = ros.level_and_message()
-    assert level == DiagnosticStatus.WARN and "40 rejected (frame_id): pose: header.frame_id: got 'map'" in message
+    assert level == DiagnosticStatus.WARN and "rejected (frame_id): pose: header.frame_id: got 'map'" in message
     ros.send(100)
     wait_for(lambda: len(ros.images) == 1)
-    time.sleep(0.7)  # two periods: the rejections are history
+    time.sleep(1.2)  # two periods: the rejections are history
     level, message = ros.level_and_message()
     assert level == DiagnosticStatus.OK and "map" not in message
     assert ros.status()["rejected.frame_id"] == "40"  # the totals stay
+    # one line per period that saw rejections (the burst may straddle a period's end), the rest counted
     err = capfd.readouterr().err
-    assert err.count("pose rejected (frame_id)") == 1
-    assert "39 more poses rejected (frame_id) in the last 0.3 s" in err
+    first_lines = err.count("pose rejected (frame_id)")
+    summarised = sum(int(n) for n in re.findall(r"(\d+) more poses rejected \(frame_id\) in the last 0.5 s", err))
+    assert first_lines in (1, 2) and first_lines + summarised == 40
 
 
 def test_a_stalled_mechanics_stage_is_reported_while_it_lasts(ros):
@@ -298,6 +301,24 @@ def test_replay_reports_what_the_node_would_refuse():
     assert lines[1].startswith("1 of 4 poses would be rejected (stamp_backwards); first: message 2: header.stamp")
     assert lines[2] == "stamps go backwards: use --restamp"
     assert would_be_rejected(poses, {"tracker_frame": "map", "phantom_frame": "tracker"}, restamp=True) == []
+
+
+def test_a_failed_rebuild_warns_and_the_previous_simulator_keeps_serving(ros):
+    def factory(scene, preset):
+        if preset == "reference":
+            raise RuntimeError("reference needs more memory")
+        return FakeSimulator(scene, preset)
+
+    node = DeformusNode(simulator_factory=factory, context=ros.ctx, parameter_overrides=[
+        Parameter("mode", value="replay"), Parameter("diagnostics_period_s", value=60.0)])
+    ros.node = node
+    ros.executor.add_node(node)
+    wait_for(lambda: node.state == "running")
+    assert node.set_parameters([Parameter("preset", value="reference")])[0].successful
+    wait_for(lambda: "the previous one keeps serving" in ros.level_and_message()[1], what="the failed rebuild")
+    level, message = ros.level_and_message()
+    assert level == DiagnosticStatus.WARN and "reference needs more memory" in message
+    assert _frame_setting(ros, "frame.preset", 1) == "fast"
 
 
 def test_a_simulator_that_cannot_be_built_is_an_error(ros):

@@ -49,7 +49,7 @@ class Recorder:
         self.frames, self.rejected, self.failed, self.ready = [], [], [], []
         self.listener = Listener(on_frame=lambda job, frame, s, settings: self.frames.append((job, frame, settings)),
                                  on_rejected=lambda r, m: self.rejected.append((r, m)),
-                                 on_failed=lambda m, tb: self.failed.append(m),
+                                 on_failed=lambda kind, m, tb: self.failed.append(m),
                                  on_ready=lambda settings, seconds: self.ready.append(settings))
 
 
@@ -170,6 +170,7 @@ def test_a_failed_rebuild_keeps_the_old_simulator_and_a_failed_first_build_is_a_
     scheduler.submit(job(1))
     assert scheduler.wait_idle(10)
     assert scheduler.state == "running" and rec.frames[0][2]["preset"] == "old"
+    assert scheduler.snapshot()["counts"]["build_failed"] == 1
 
     lone = Recorder()
     first = FrameScheduler(lone.listener)
@@ -199,5 +200,8 @@ def test_period_status_levels_describe_the_last_period():
     assert failed.level == "ERROR" and "1 frames failed: simulation failed: X" in failed.message
     stalled = period_status("running", later, base, 1.0, "replay", {}, mechanics_busy_s=7.5)
     assert stalled.level == "WARN" and "mechanics busy for 7.5 s" in stalled.message
-    assert period_status("failed", later, base, 1.0, "replay", {"failed": "no scene"}).level == "ERROR"
+    failed_build = period_status("failed", later, base, 1.0, "replay", {"build": "no scene"})
+    assert (failed_build.level, failed_build.message) == ("ERROR", "no scene")
+    rebuild = period_status("running", dict(later, build_failed=1), base, 1.0, "replay", {"build": "no GPU"})
+    assert rebuild.level == "WARN" and "no GPU; the previous one keeps serving" in rebuild.message
     assert period_status("starting", {}, {}, 1.0, "replay", {}).level == "WARN"
