@@ -68,6 +68,7 @@ class FrameScheduler:
         self._settings: dict = {}
         self._pending: tuple | None = None  # (simulator, settings) built, waiting for a frame boundary
         self._building = 0
+        self._in_flight = 0  # poses taken and not yet published, refused or failed
         self._mechanics_since: float | None = None  # perf_counter when the pose in mechanics was taken
         self._imaging_since: float | None = None
         self._stop = False
@@ -157,7 +158,9 @@ class FrameScheduler:
                     job, self._latest = self._latest, None
                 else:
                     job = self._queue.popleft()
+                self._in_flight += 1
                 self._mechanics_since = started = time.perf_counter()
+            handed_off = False
             try:
                 deformation = self._guarded(lambda: simulator.deform(job.pose))
                 if deformation is None:
@@ -170,16 +173,19 @@ class FrameScheduler:
                     while self._handoff is not None:
                         self._lock.wait()
                     self._handoff = (job, deformation, simulator, settings, started)
+                    handed_off = True
                     self._lock.notify_all()
             finally:
                 with self._lock:
                     self._mechanics_since = None
+                    self._in_flight -= not handed_off  # a handed-off job is imaging's to finish
                     self._lock.notify_all()
 
     def _run_imaging(self) -> None:
         while True:
             with self._lock:
-                while self._handoff is None and not self._stop:
+                # On stop, a deformation still being computed is rendered too: the frame in flight finishes.
+                while self._handoff is None and not (self._stop and self._in_flight == 0):
                     self._lock.wait()
                 if self._handoff is None:  # stopped, nothing left to render
                     return
@@ -191,6 +197,7 @@ class FrameScheduler:
             finally:
                 with self._lock:
                     self._imaging_since = None
+                    self._in_flight -= 1
                     self._lock.notify_all()
 
     def _finish(self, job: Job, simulator, settings: dict, deformation, started: float) -> None:
@@ -241,8 +248,7 @@ class FrameScheduler:
         """True once every accepted pose has been simulated (or refused) and nothing is in flight."""
         deadline = time.monotonic() + timeout_s
         with self._lock:
-            while (self._latest is not None or self._queue or self._handoff is not None
-                   or self._mechanics_since is not None or self._imaging_since is not None):
+            while self._latest is not None or self._queue or self._in_flight:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False

@@ -205,3 +205,25 @@ def test_period_status_levels_describe_the_last_period():
     rebuild = period_status("running", dict(later, build_failed=1), base, 1.0, "replay", {"build": "no GPU"})
     assert rebuild.level == "WARN" and "no GPU; the previous one keeps serving" in rebuild.message
     assert period_status("starting", {}, {}, 1.0, "replay", {}).level == "WARN"
+
+
+def test_close_finishes_the_frame_in_flight_in_both_stages(started):
+    deform_gate, render_gate = threading.Event(), threading.Event()
+    sim = FakeSimulator(deform_gate=deform_gate, render_gate=render_gate)
+    scheduler, rec = started(sim, mode="replay")
+    deform_gate.set()
+    scheduler.submit(job(1))
+    wait_for(lambda: scheduler.snapshot()["imaging_busy_s"] is not None)  # pose 1 in imaging
+    deform_gate.clear()
+    sim.deforming.clear()
+    scheduler.submit(job(2))
+    wait_for(sim.deforming.is_set)  # pose 2 in mechanics
+    assert not scheduler.wait_idle(0.05)
+    closing = threading.Thread(target=scheduler.close)
+    closing.start()
+    render_gate.set()
+    wait_for(lambda: len(rec.frames) == 1)
+    time.sleep(0.05)  # imaging is idle now, with the stop already requested
+    deform_gate.set()
+    closing.join(10)
+    assert [f.x for _, f, _ in rec.frames] == [1, 2]
