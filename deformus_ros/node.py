@@ -182,6 +182,7 @@ class DeformusNode(Node):
         self._suppressed: dict[str, int] = {}  # reason -> rejections not logged this period
         self._received = 0
         self._record_errors = 0
+        self._closing = False
         self._last_frame: dict[str, str] = {}
         self._last_preparation = ""
         self._geometry: dict | None = None
@@ -606,9 +607,10 @@ class DeformusNode(Node):
         try:
             publisher.publish(msg)
         except Exception:
-            if self.context.ok():
+            if self.context.ok() and not self._closing:
                 raise
-            # after shutdown (SIGINT/SIGTERM) the frame in flight is recorded, but cannot be published
+            # after shutdown (SIGINT/SIGTERM) or while the node is destroyed, a message in flight (the last
+            # frame, a timer's diagnostics) is recorded but cannot be published
 
     @property
     def state(self) -> str:
@@ -630,6 +632,8 @@ class DeformusNode(Node):
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Stop the scheduler (the frame in flight is finished and published), then close the recording."""
+        self._closing = True
+        self._timer.cancel()  # no periodic diagnostics on publishers that are about to go
         for name in self._scheduler.close(timeout_s):
             self.get_logger().warning(f"{name}: the frame in flight did not finish within {timeout_s:g} s")
         if self.recorder is not None and not self.recorder.closed:

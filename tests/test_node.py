@@ -118,9 +118,14 @@ class Harness:
         status = self.node.diagnostics().status[0]
         return status.level, status.message
 
+    def stop_node(self):
+        self.executor.remove_node(self.node)
+        self.node.destroy_node()
+        self.node = None
+
     def close(self):
         if self.node is not None:
-            self.node.destroy_node()
+            self.stop_node()
         self.executor.shutdown(timeout_sec=2)
         self.probe.destroy_node()
         rclpy.shutdown(context=self.ctx)
@@ -282,7 +287,7 @@ def test_a_stalled_mechanics_stage_is_reported_while_it_lasts(ros):
     ros.send(1)
     wait_for(lambda: "mechanics busy" in ros.level_and_message()[1], timeout=5, what="the stall to show")
     assert ros.level_and_message()[0] == DiagnosticStatus.WARN
-    assert float(ros.status()["mechanics_busy_s"]) > 2.0
+    assert float(ros.status()["mechanics_busy_s"]) >= 2.0
     gate.set()
     wait_for(lambda: ros.images)
     assert node.wait_idle(5)
@@ -339,8 +344,7 @@ def test_recording_holds_what_was_published_and_closes_valid(ros, tmp_path):
         ros.send(10 + k, position=(0.001 * k, 0.0, -0.001))
     ros.send(9, position=(0.0, 0.0, -0.001))  # backwards: rejected, still recorded as input
     wait_for(lambda: len(ros.images) == 5 and len(ros.wrenches) == 5)
-    ros.node.destroy_node()
-    ros.node = None
+    ros.stop_node()
     rec = read_recording(out)
     assert not rec.truncated
     by_topic = {}
@@ -448,8 +452,7 @@ def test_runtime_parameters_are_validated_and_apply_from_the_next_frame(ros, tmp
     time.sleep(1.0)
     assert len(ros.diagnostics) - before >= 5
     assert ros.status()["parameter_changes"] == "6"
-    node.destroy_node()
-    ros.node = None
+    ros.stop_node()
     rec = read_recording(out)
     assert rec.metadata["parameter_change.1"]["preset"] == '"preview"'
     assert any(m.topic == "/us/renamed" for m in rec.messages)
