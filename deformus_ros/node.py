@@ -388,14 +388,15 @@ class DeformusNode(Node):
         self.destroy_publisher(old)
 
     def _note_parameter_change(self, values: dict) -> None:
-        text = ", ".join(f"{k}={v!r}" for k, v in values.items())
+        # array parameters arrive as array.array: plain lists for the log and the JSON record
+        plain = {k: v if isinstance(v, (str, bool, int, float)) else list(v) for k, v in values.items()}
+        text = ", ".join(f"{k}={v!r}" for k, v in plain.items())
         self._parameter_changes += 1
         self._last_parameter_change = text
         self.get_logger().info(f"parameters changed: {text} (from the next frame)")
         if self.recorder is not None:
             self.recorder.add_metadata(f"parameter_change.{self._parameter_changes}", {
-                "unix_ns": time.time_ns(), **{k: json.dumps(list(v) if isinstance(v, (list, tuple)) else v)
-                                              for k, v in values.items()}})
+                "unix_ns": time.time_ns(), **{k: json.dumps(v) for k, v in plain.items()}})
 
     def _on_reload(self, request, response):
         """Re-read the scene file (and the overrides); the current simulator serves until the new one is ready."""

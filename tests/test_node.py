@@ -438,6 +438,8 @@ def test_runtime_parameters_are_validated_and_apply_from_the_next_frame(ros, tmp
     assert ros.scenes[-1].effects["friction"] == "off"
     assert ros.scenes[-1].acquisition.dynamic_range_db == 55.0  # earlier changes stay
     # acceptance and output parameters change at once
+    assert set_(tracker_to_phantom=[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])[0].successful
+    assert not set_(tracker_to_phantom=[0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0])[0].successful  # not a unit quaternion
     assert set_(max_distance_m=0.001)[0].successful
     ros.send(4, position=(0.0, 0.0, 0.01))  # 10 mm above the phantom
     wait_for(lambda: ros.status().get("rejected.outside_phantom") == "1")
@@ -451,10 +453,11 @@ def test_runtime_parameters_are_validated_and_apply_from_the_next_frame(ros, tmp
     assert set_(diagnostics_period_s=0.1)[0].successful  # from 1 s
     time.sleep(1.0)
     assert len(ros.diagnostics) - before >= 5
-    assert ros.status()["parameter_changes"] == "6"
+    assert ros.status()["parameter_changes"] == "7"
     ros.stop_node()
     rec = read_recording(out)
     assert rec.metadata["parameter_change.1"]["preset"] == '"preview"'
+    assert rec.metadata["parameter_change.4"]["tracker_to_phantom"] == "[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]"
     assert any(m.topic == "/us/renamed" for m in rec.messages)
 
 
