@@ -15,11 +15,13 @@ thread, so a slow precompute never blocks the caller, and runs frames on worker 
 serving; the new one takes over at the next pose the mechanics thread starts, and a deformation is always
 rendered by the simulator that made it.
 
-A `PoseError` from `deform` or `render` is a rejection (reason `simulator`), any other exception a failed
-frame, and so is a frame whose envelope has NaN/Inf pixels: it is never handed to `on_frame`.
+A `PoseError` from `deform` or `render` is a rejection, counted by `refusal_reason` (`simulator.<what>`),
+any other exception a failed frame, and so is a frame whose envelope has NaN/Inf pixels: it is never handed
+to `on_frame`.
 """
 from __future__ import annotations
 
+import re
 import threading
 import time
 import traceback
@@ -34,6 +36,14 @@ from .pose import Pose, PoseError
 MODES = ("realtime", "replay")
 # Stages a frame can spend long in before the mechanics are ready in a new area: worth a diagnostic.
 PREPARATION_STAGES = ("fem_precompute", "contact_prepare")
+
+
+def refusal_reason(message: str) -> str:
+    """`simulator.<what>` from a simulator's refusal, whose first words (before ':') name the field or the
+    reason ('pose.position: got ...' -> 'simulator.pose_position')."""
+    head, colon, _ = message.partition(":")
+    slug = re.sub(r"[^a-z0-9]+", "_", head.strip().lower()).strip("_")[:40] if colon else ""
+    return f"simulator.{slug}" if slug else "simulator"
 
 
 @dataclass
@@ -222,8 +232,9 @@ class FrameScheduler:
                 raise FloatingPointError("the simulated envelope has NaN/Inf pixels")
             return result
         except PoseError as e:
-            self.count_rejection("simulator")
-            self._listener.on_rejected("simulator", str(e))
+            reason = refusal_reason(str(e))
+            self.count_rejection(reason)
+            self._listener.on_rejected(reason, str(e))
         except Exception as e:
             self._fail(f"simulation failed: {type(e).__name__}: {e}", traceback.format_exc())
         return None

@@ -19,6 +19,7 @@ from .acceptance import PoseAcceptance, PoseRejected
 from .pipeline import Frame, Simulator
 from .pose import PoseError
 from .scene import Scene
+from .scheduling import refusal_reason
 from .trajectory import StampedPose
 
 POSE_TOPIC, IMAGE_TOPIC, DIAGNOSTICS_TOPIC = "/probe/pose", "/us/bmode", "/diagnostics"
@@ -32,7 +33,7 @@ class SequenceResult:
     stamps_ns: list[int] = field(default_factory=list)
     indices: list[int] = field(default_factory=list)  # trajectory index of each frame
     rejected: list[str] = field(default_factory=list)  # "source: reason message", in order
-    reasons: Counter = field(default_factory=Counter)  # reason -> count (acceptance reasons, `simulator`)
+    reasons: Counter = field(default_factory=Counter)  # reason -> count (acceptance reasons, `simulator.*`)
     warm_up_seconds: dict[str, float] = field(default_factory=dict)
     interrupted: bool = False  # Ctrl-C: the frames so far are kept and the recording is closed valid
 
@@ -108,9 +109,10 @@ def _simulate_poses(poses, acceptance, simulator, recorder, result, png_dir, pro
                                      stamped.orientation_wxyz, stamped.source)
             frame = simulator.simulate(pose)
         except PoseError as e:
-            reason = e.reason if isinstance(e, PoseRejected) else "simulator"
+            refused = not isinstance(e, PoseRejected)  # by the simulator, not by the acceptance rule
+            reason = refusal_reason(str(e)) if refused else e.reason
             result.reasons[reason] += 1
-            result.rejected.append(f"{stamped.source}: {e}" if reason == "simulator" else str(e))
+            result.rejected.append(f"{stamped.source}: {e}" if refused else str(e))
             if recorder is not None:
                 recorder.write_rejection(stamped, f"{reason}: {e}", result.reasons)
             continue

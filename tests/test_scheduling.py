@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from deformus_ros.pose import Pose, PoseError
-from deformus_ros.scheduling import FrameScheduler, Job, Listener, period_status
+from deformus_ros.scheduling import FrameScheduler, Job, Listener, period_status, refusal_reason
 
 
 class FakeSimulator:
@@ -131,8 +131,8 @@ def test_refused_failed_and_nan_frames_are_counted_and_never_published(started):
     assert scheduler.wait_idle(10)
     assert [f.x for _, f, _ in rec.frames] == [1, 2]
     counts = scheduler.snapshot()["counts"]
-    assert counts["rejected.simulator"] == 1 and counts["failed"] == 2 and counts["published"] == 2
-    assert rec.rejected == [("simulator", "pose: the fake refuses x < 0")]
+    assert counts["rejected.simulator.pose"] == 1 and counts["failed"] == 2 and counts["published"] == 2
+    assert rec.rejected == [("simulator.pose", "pose: the fake refuses x < 0")]
     assert "imaging broke" in rec.failed[0] and "NaN/Inf" in rec.failed[1]
 
 
@@ -227,3 +227,9 @@ def test_close_finishes_the_frame_in_flight_in_both_stages(started):
     deform_gate.set()
     closing.join(10)
     assert [f.x for _, f, _ in rec.frames] == [1, 2]
+
+
+def test_refusals_are_counted_by_the_reason_their_message_starts_with():
+    assert refusal_reason("pose.position: got [0, 0, 90] mm") == "simulator.pose_position"
+    assert refusal_reason("Contact not converged: 50 iterations") == "simulator.contact_not_converged"
+    assert refusal_reason("no colon in this one") == "simulator"
