@@ -158,6 +158,11 @@ class McapRecorder:
     def __exit__(self, *exc):
         self.close()
 
+    def set_qos(self, topic: str, qos: str) -> None:
+        """QoS YAML to store for `topic` when its channel is registered (its first message)."""
+        with self._lock:
+            self._qos[topic] = qos
+
     def write(self, topic: str, msg: Any, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         self.write_serialized(topic, type_name(msg), serialize_message(msg), log_time_ns, publish_time_ns,
                               schema=lambda: message_definition(type(msg)))
@@ -247,7 +252,8 @@ class McapRecorder:
 
 
 # --------------------------------------------------------------------------------------------- messages
-def _stamp(stamp_ns: int):
+def stamp_message(stamp_ns: int):
+    """builtin_interfaces/Time of an integer time in ns."""
     from builtin_interfaces.msg import Time
     return Time(sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000))
 
@@ -263,7 +269,7 @@ def image_message(frame, stamp, frame_id: str = "us_probe"):
     if bmode.ndim != 2:
         raise ValueError(f"frame.bmode: got shape {bmode.shape}, expected (rows, columns)")
     msg = Image()
-    msg.header.stamp = _stamp(stamp) if isinstance(stamp, (int, np.integer)) else stamp
+    msg.header.stamp = stamp_message(stamp) if isinstance(stamp, (int, np.integer)) else stamp
     msg.header.frame_id = frame_id
     msg.height, msg.width = (int(n) for n in bmode.shape)
     msg.encoding = "mono8"
@@ -271,6 +277,60 @@ def image_message(frame, stamp, frame_id: str = "us_probe"):
     msg.step = msg.width
     msg.data = bmode.tobytes()  # assigning the array itself is ~500x slower
     return msg
+
+
+def probe_wrench(frame) -> tuple[np.ndarray, np.ndarray]:
+    """(force N, torque N m) that the tissue exerts on the probe, in the probe frame, the torque about the
+    probe-face centre: what a wrist force/torque sensor at the face would read. Zero out of contact.
+
+    The frame holds the probe's force on the tissue and its torque about the face centre, in the phantom
+    frame; the tissue's reaction is their negative, and R^T (R's columns = probe axes) expresses it in the
+    probe frame."""
+    rotation = np.asarray(frame.pose.rotation, dtype=float)
+    force = frame.contact_force_n
+    torque = getattr(frame, "contact_torque_n_m", None)
+    force_probe = np.zeros(3) if force is None else -(rotation.T @ np.asarray(force, dtype=float))
+    torque_probe = np.zeros(3) if torque is None else -(rotation.T @ np.asarray(torque, dtype=float))
+    return force_probe + 0.0, torque_probe + 0.0  # + 0.0: no negative zeros in what is published
+
+
+def wrench_message(frame, stamp, frame_id: str = "us_probe"):
+    """geometry_msgs/WrenchStamped of `probe_wrench(frame)`; `stamp` is a builtin_interfaces/Time or int ns."""
+    from geometry_msgs.msg import WrenchStamped
+    force, torque = probe_wrench(frame)
+    msg = WrenchStamped()
+    msg.header.stamp = stamp_message(stamp) if isinstance(stamp, (int, np.integer)) else stamp
+    msg.header.frame_id = frame_id
+    msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z = (float(v) for v in force)
+    msg.wrench.torque.x, msg.wrench.torque.y, msg.wrench.torque.z = (float(v) for v in torque)
+    return msg
+
+
+def image_geometry(frame) -> dict:
+    """The pixel grid of a frame's image: size, spacing of pixel centres and centre of pixel (0, 0) in the
+    probe frame (x lateral grows with the column, z depth with the row), metres."""
+    x, z = np.asarray(frame.x_m, dtype=float), np.asarray(frame.z_m, dtype=float)
+    dx = float((x[-1] - x[0]) / (len(x) - 1)) if len(x) > 1 else 0.0
+    dz = float((z[-1] - z[0]) / (len(z) - 1)) if len(z) > 1 else 0.0
+    return {"image.width": len(x), "image.height": len(z), "image.pixel_spacing_m": [dx, dz],
+            "image.origin_m": [float(x[0]), float(z[0])]}
+
+
+def geometry_values(geometry: dict) -> dict[str, str]:
+    """`image_geometry` as diagnostic strings ('0.0001 0.0001')."""
+    return {k: " ".join(f"{v:.9g}" for v in value) if isinstance(value, list) else str(value)
+            for k, value in geometry.items()}
+
+
+def recording_metadata(scene, preset: str, mode: str, tracker_to_phantom, tracker_frame: str,
+                       phantom_frame: str, image_frame: str) -> dict:
+    """The `deformus` metadata record, the same for the node's recordings and offline ones."""
+    transform = tuple(tracker_to_phantom.translation_m) + tuple(tracker_to_phantom.rotation_wxyz)
+    return {"deformus_ros_version": __version__, "scene_file": scene.source, "scene_name": scene.name,
+            "scene_hash": scene.content_hash, "scene_resolved_json": scene.resolved, "seed": scene.seed,
+            "preset": preset, "mode": mode, "tracker_to_phantom": " ".join(f"{x:.9g}" for x in transform),
+            "tracker_frame": tracker_frame, "phantom_frame": phantom_frame, "image_frame": image_frame,
+            "started_unix_ns": time.time_ns()}
 
 
 DIAGNOSTIC_NAME = "deformus: ultrasound simulation"
@@ -288,6 +348,9 @@ def frame_diagnostics(frame) -> dict[str, str]:
         force = np.asarray(frame.contact_force_n, dtype=float)
         values["contact_force_n"] = " ".join(f"{v:.6g}" for v in force)
         values["contact_force_norm_n"] = f"{float(np.linalg.norm(force)):.6g}"
+    force_probe, torque_probe = probe_wrench(frame)
+    values["wrench.force_n"] = " ".join(f"{v:.6g}" for v in force_probe)
+    values["wrench.torque_n_m"] = " ".join(f"{v:.6g}" for v in torque_probe)
     for stage, seconds in frame.stage_seconds.items():
         values[f"stage_s.{stage}"] = f"{seconds:.6f}"
     values["total_s"] = f"{sum(v for k, v in frame.stage_seconds.items() if '.' not in k):.6f}"
@@ -310,7 +373,7 @@ def diagnostics_message(stamp, frame=None, *, rejected: int = 0, error: str = ""
                               DiagnosticStatus.OK if level is None else level,
                               message=error or "ok", values=[KeyValue(key=k, value=v) for k, v in kv.items()])
     msg = DiagnosticArray(status=[status])
-    msg.header.stamp = _stamp(stamp) if isinstance(stamp, (int, np.integer)) else stamp
+    msg.header.stamp = stamp_message(stamp) if isinstance(stamp, (int, np.integer)) else stamp
     return msg
 
 
@@ -318,7 +381,7 @@ def pose_message(stamp_ns: int, frame_id: str, position_m, orientation_wxyz):
     """geometry_msgs/PoseStamped from a position (m) and a (w, x, y, z) quaternion."""
     from geometry_msgs.msg import PoseStamped
     msg = PoseStamped()
-    msg.header.stamp = _stamp(stamp_ns)
+    msg.header.stamp = stamp_message(stamp_ns)
     msg.header.frame_id = frame_id
     p, q = msg.pose.position, msg.pose.orientation
     p.x, p.y, p.z = (float(v) for v in position_m)
