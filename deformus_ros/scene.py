@@ -122,6 +122,10 @@ class Acquisition:
     receive_f_number: float
     elevation_slab_m: float  # full elevation thickness of scatterers the imaging uses
     preset: str
+    gain_db: float = 0.0  # display gain over the calibrated reference level
+    tgc_depths_m: tuple[float, ...] = (0.0,)  # time-gain compensation: depths (increasing) ...
+    tgc_gains_db: tuple[float, ...] = (0.0,)  # ... and the gain there, linear in between, constant beyond
+    normalize_per_frame: bool = False  # display each frame against its own brightest pixel instead
 
     @property
     def steering_angles_rad(self) -> np.ndarray:
@@ -625,6 +629,27 @@ def _read_acquisition(data: Any, source: str, probe: Probe) -> Acquisition:
         elevation_slab_m=r.get("elevation_slab_mm", "float", probe.element_height_m / MM,
                                lambda v: 0 < v <= 50, "in (0, 50] mm") * MM,
         preset=r.get("preset", "str", "fast", lambda v: v in PRESETS, f"one of {PRESETS}"),
+        gain_db=r.get("gain_dB", "float", 0.0, lambda v: -60 <= v <= 60, "in [-60, 60] dB"),
+        normalize_per_frame=r.get("normalize_per_frame", "bool", False),
+        **_read_tgc(r),
     )
     r.done()
     return a
+
+
+def _read_tgc(r: _Reader) -> dict:
+    """acquisition.tgc_depths_mm / tgc_gains_dB: the time-gain compensation curve, one gain per depth."""
+    depths = r.get("tgc_depths_mm", "section", [0.0])
+    gains = r.get("tgc_gains_dB", "section", [0.0])
+    for key, values, check, expected in (
+            ("tgc_depths_mm", depths, lambda v: v >= 0, "depths >= 0 mm"),
+            ("tgc_gains_dB", gains, lambda v: -60 <= v <= 60, "gains in [-60, 60] dB")):
+        if (not isinstance(values, list) or not values
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and check(v)
+                           for v in values)):
+            r.fail(r.path(key), values, f"a non-empty list of {expected}")
+    if len(gains) != len(depths):
+        r.fail(r.path("tgc_gains_dB"), gains, f"one gain per depth of tgc_depths_mm ({len(depths)})")
+    if any(b <= a for a, b in zip(depths, depths[1:])):
+        r.fail(r.path("tgc_depths_mm"), depths, "strictly increasing depths")
+    return {"tgc_depths_m": tuple(float(d) * MM for d in depths), "tgc_gains_db": tuple(float(g) for g in gains)}

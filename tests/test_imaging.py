@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from deformus_ros import imaging
+from deformus_ros.imaging.pymust_chain import pymust_image, pymust_rf
 from deformus_ros.metrics import FULLY_DEVELOPED_SPECKLE_SNR, envelope_snr, rayleigh_kl_divergence
 
 MM = 1e-3
@@ -39,60 +40,39 @@ def speckle(rng, n, x_mm, z_mm, y_mm=(-2.5, 2.5)):
 
 
 @pytest.fixture(scope="module")
-def pymust_case(probe, small_acq):
+def pymust_case(small_acq):
     """400 scatterers (3-D) and what pymust makes of them: SIMUS RF per transmit, and the compounded envelope
     of its plane-wave chain (rf2iq -> dasmtx, linear, the same f-number -> sum over transmits)."""
-    pymust = pytest.importorskip("pymust")
+    pytest.importorskip("pymust")
     pos, rc = speckle(np.random.default_rng(3), 400, (-7, 7), (0.5, 12))
-    param = pymust.getparam("L11-5v")
-    param.fs = small_acq.sampling_factor * param.fc
-    param.attenuation = small_acq.attenuation_db_cm_mhz
-    param.c = small_acq.speed_of_sound_m_s
-    xx, zz = np.meshgrid(small_acq.x_m, small_acq.z_m)
-    rf, iq_sum = [], 0
-    for angle in small_acq.steering_angles_rad:
-        delays = pymust.txdelay(param, angle)
-        sig, spectrum = pymust.simus(*(v.reshape(1, -1) for v in (pos[:, 0], pos[:, 1], pos[:, 2], rc)), delays,
-                                     param.copy())
-        n_freq = spectrum.shape[0]
-        n_fft = int(np.ceil(param.fs / 2 / param.fc * (n_freq - 1)))
-        rf.append((sig, n_fft, n_fft * 2 * param.fc / (n_freq - 1)))  # RF, its irfft length, its true rate
-        das_param = param.copy()
-        das_param.fnumber = small_acq.receive_f_number
-        das = pymust.dasmtx(1j * np.array(sig.shape), xx, zz, delays, das_param, "linear")
-        iq = pymust.rf2iq(sig, param.copy())
-        iq_sum = iq_sum + (das @ iq.flatten(order="F")).reshape(xx.shape, order="F")
-    return pos, rc, rf, np.abs(iq_sum)
+    return pos, rc, pymust_image(pos, rc, small_acq)
 
 
 def test_reference_rf_matches_pymust_simus(pymust_case, probe, small_acq):
-    pos, rc, rf, _ = pymust_case
-    for angle, (sig, n_fft, rate) in zip(small_acq.steering_angles_rad, rf):
-        ours = imaging.simulate_rf(pos, rc, probe, small_acq, [angle], fs_hz=rate, n_samples=sig.shape[0])[0]
+    pos, rc, theirs = pymust_case
+    for angle, transmit in zip(small_acq.steering_angles_rad, theirs.transmits):
+        sig = transmit.rf
+        ours = imaging.simulate_rf(pos, rc, probe, small_acq, [angle], fs_hz=transmit.fs_hz,
+                                   n_samples=sig.shape[0])[0]
         assert normalised_inner(ours, sig) >= 0.99
         # same amplitude: pymust's RF is ours over its irfft length (within 5 %)
-        assert np.sum(ours * sig) / np.sum(sig * sig) / n_fft == pytest.approx(1.0, abs=0.05)
+        assert np.sum(ours * sig) / np.sum(sig * sig) / transmit.n_fft == pytest.approx(1.0, abs=0.05)
 
 
 def test_reference_envelope_matches_pymust_chain(pymust_case, probe, small_acq):
-    pos, rc, _, envelope = pymust_case
+    pos, rc, theirs = pymust_case
     image = imaging.simulate_image(pos, rc, probe, small_acq, "reference")
-    assert correlation(image.envelope, envelope) >= 0.99
+    assert correlation(image.envelope, theirs.envelope) >= 0.99
 
 
 def test_reference_2d_rf_matches_pymust(probe, small_acq):
-    pymust = pytest.importorskip("pymust")
+    pytest.importorskip("pymust")
     pos, rc = speckle(np.random.default_rng(4), 300, (-6, 6), (1, 10))
-    param = pymust.getparam("L11-5v")
-    param.fs = small_acq.sampling_factor * param.fc
-    param.attenuation = small_acq.attenuation_db_cm_mhz
     angle = small_acq.steering_angles_rad[1]
-    sig, spectrum = pymust.simus(pos[:, 0].reshape(1, -1), pos[:, 2].reshape(1, -1), rc.reshape(1, -1),
-                                 pymust.txdelay(param, angle), param.copy())
-    rate = int(np.ceil(param.fs / 2 / param.fc * (spectrum.shape[0] - 1))) * 2 * param.fc / (spectrum.shape[0] - 1)
-    ours = imaging.simulate_rf(pos, rc, probe, small_acq, [angle], elevation=False, fs_hz=rate,
-                               n_samples=sig.shape[0])[0]
-    assert normalised_inner(ours, sig) >= 0.99
+    transmit = pymust_rf(pos, rc, small_acq, angle, elevation=False)
+    ours = imaging.simulate_rf(pos, rc, probe, small_acq, [angle], elevation=False, fs_hz=transmit.fs_hz,
+                               n_samples=transmit.rf.shape[0])[0]
+    assert normalised_inner(ours, transmit.rf) >= 0.99
 
 
 def test_fast_and_preview_correlate_with_reference(probe, small_acq):
@@ -121,18 +101,29 @@ def test_point_target_at_its_pixel_for_any_steering(probe, small_acq, preset):
         assert abs(acq.x_m[col] - target[0, 0]) <= acq.pixel_size_m
 
 
-def test_image_grid_and_bmode(probe, small_acq):
-    pos, rc = speckle(np.random.default_rng(6), 500, (-6, 6), (1, 11))
-    image = imaging.simulate_image(pos, rc, probe, small_acq, "fast")
-    assert image.envelope.shape == image.bmode.shape == (len(small_acq.z_m), len(small_acq.x_m))
+def test_image_grid_and_calibrated_bmode(probe, small_acq):
+    pos, rc = speckle(np.random.default_rng(6), 2000, (-6, 6), (1, 11), (-0.5, 0.5))  # ~17 / mm^3
+    acq = dataclasses.replace(small_acq, gain_db=3.0, tgc_depths_m=(2 * MM, 8 * MM), tgc_gains_db=(0.0, 6.0))
+    image = imaging.simulate_image(pos, rc, probe, acq, "fast")
+    assert image.envelope.shape == image.bmode.shape == (len(acq.z_m), len(acq.x_m))
     assert image.envelope.dtype == np.float32 and image.bmode.dtype == np.uint8
-    np.testing.assert_array_equal(image.x_m, small_acq.x_m)
-    np.testing.assert_array_equal(image.z_m, small_acq.z_m)
-    dr = small_acq.dynamic_range_db
-    expected = np.clip(255 * (20 * np.log10(image.envelope / image.envelope.max()) + dr) / dr, 0, 255).astype(np.uint8)
+    np.testing.assert_array_equal(image.x_m, acq.x_m)
+    np.testing.assert_array_equal(image.z_m, acq.z_m)
+    dr = acq.dynamic_range_db
+    tgc = np.interp(acq.z_m, [2 * MM, 8 * MM], [0.0, 6.0])[:, None]
+    level = 20 * np.log10(image.envelope / image.reference_level) + 3.0 + tgc
+    expected = np.clip(255 * (level - imaging.bmode.WHITE_LEVEL_DB + dr) / dr, 0, 255).astype(np.uint8)
     np.testing.assert_array_equal(image.bmode, expected)
-    assert image.bmode.max() == 255 and image.fs_hz == small_acq.sampling_factor * probe.center_frequency_hz
+    assert image.fs_hz == acq.sampling_factor * probe.center_frequency_hz
     assert {"rf", "beamform", "envelope"} <= set(image.stage_seconds)
+    # one scale for every frame of a run: another frame, a tenth of the scatterers, the same reference level
+    other = imaging.simulate_image(pos[:200], rc[:200], probe, acq, "fast")
+    assert other.reference_level == image.reference_level
+    assert other.bmode.mean() < image.bmode.mean() - 20
+    # per-frame normalisation (an option): the brightest pixel is white whatever the gain
+    normalised = imaging.simulate_image(pos[:200], rc[:200], probe,
+                                        dataclasses.replace(acq, normalize_per_frame=True), "fast")
+    assert normalised.bmode.max() == 255 and normalised.bmode.mean() > other.bmode.mean() + 20
 
 
 @pytest.mark.parametrize("preset", ["reference", "fast", "preview"])
@@ -145,9 +136,54 @@ def test_deterministic(probe, small_acq, preset):
 
 @pytest.mark.parametrize("preset", ["reference", "fast", "preview"])
 def test_empty_input_gives_black_image(probe, small_acq, preset):
-    image = imaging.simulate_image(np.empty((0, 3)), np.empty(0), probe, small_acq, preset)
-    assert image.envelope.shape == (len(small_acq.z_m), len(small_acq.x_m))
-    assert not image.envelope.any() and not image.bmode.any()
+    for acq in (small_acq, dataclasses.replace(small_acq, normalize_per_frame=True)):
+        image = imaging.simulate_image(np.empty((0, 3)), np.empty(0), probe, acq, preset)
+        assert image.envelope.shape == (len(acq.z_m), len(acq.x_m))
+        assert not image.envelope.any() and not image.bmode.any()
+
+
+@pytest.mark.filterwarnings("ignore:overflow:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
+@pytest.mark.parametrize("preset", ["reference", "fast", "preview"])
+def test_non_finite_input_or_envelope_is_refused_never_black(probe, small_acq, preset):
+    pos, rc = speckle(np.random.default_rng(10), 50, (-5, 5), (2, 10))
+    bad_pos = pos.copy()
+    bad_pos[3, 1], bad_pos[7, 2] = np.nan, np.inf
+    with pytest.raises(imaging.ImagingError, match=r"scatterer positions: 2 of 150 values are not finite"):
+        imaging.simulate_image(bad_pos, rc, probe, small_acq, preset)
+    bad_rc = rc.copy()
+    bad_rc[0] = -np.inf
+    with pytest.raises(imaging.ImagingError, match=r"scatterer amplitudes: 1 of 50 values"):
+        imaging.simulate_image(pos, bad_rc, probe, small_acq, preset)
+    # finite inputs whose echoes overflow: the envelope is not finite, and that is said, not shown black
+    with pytest.raises(imaging.ImagingError, match=r"envelope: \d+ of \d+ values are not finite"):
+        imaging.simulate_image(pos, np.full(50, 1e300), probe, small_acq, preset)
+    assert issubclass(imaging.ImagingError, RuntimeError)
+
+
+def _echo_energy(image) -> float:
+    return float(np.sum(image.envelope.astype(float) ** 2))
+
+
+@pytest.mark.parametrize("preset", ["reference", "fast", "preview"])
+def test_uncoupled_elements_neither_transmit_nor_receive(probe, scene, preset):
+    acq = dataclasses.replace(scene.acquisition, n_plane_waves=3)
+    left_uncoupled = probe.element_x_m >= 0  # element 0 is at the most negative x
+    for x_mm, kept in ((-12, (0, 0.01)), (12, (0.8, 1.25))):
+        target = np.array([[x_mm * MM, 0.0, 10 * MM]])
+        whole = imaging.simulate_image(target, [1.0], probe, acq, preset)
+        half = imaging.simulate_image(target, [1.0], probe, acq, preset, coupled_elements=left_uncoupled)
+        ratio = _echo_energy(half) / _echo_energy(whole)
+        assert kept[0] <= ratio <= kept[1], (x_mm, ratio)
+        assert half.reference_level == whole.reference_level  # the display scale does not follow coupling
+    pos, rc = speckle(np.random.default_rng(11), 300, (-10, 10), (2, 18))
+    silent = imaging.simulate_image(pos, rc, probe, acq, preset, coupled_elements=np.zeros(probe.n_elements, bool))
+    assert not silent.envelope.any() and not silent.bmode.any()
+
+
+def test_coupling_mask_is_checked(probe, small_acq):
+    for mask in (np.ones(probe.n_elements - 1, bool), np.ones(probe.n_elements)):
+        with pytest.raises(ValueError, match=r"coupled_elements: .* expected a boolean mask of shape \(128,\)"):
+            imaging.simulate_image(np.zeros((1, 3)), [1.0], probe, small_acq, "fast", coupled_elements=mask)
 
 
 def test_speckle_is_fully_developed(probe, scene):

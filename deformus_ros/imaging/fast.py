@@ -1,0 +1,147 @@
+"""The narrow-band fast model: I/Q of every element for every transmit, from weights at fc.
+
+Transmit: each plane wave by stationary phase over the continuous aperture (Fresnel edges), which leaves out
+the array's grating lobes; receive: SIMUS's element response at fc for the elements the f-number aperture
+can use. Off-plane echoes are placed at the elevation factor's group delay. Echo impulses are deposited
+(4-point Lagrange) and convolved with the two-way baseband pulse, shaped by the attenuation of the path
+length (pulses 15 mm apart, blended).
+"""
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import scipy.fft
+import scipy.special
+
+from . import fast_kernels as kern
+from .grid import Grid, plane_wave_arrival
+from .transducer import Transducer, pulse_support, worker_threads
+from .transducer_kernels import elevation_factors
+
+FAST_PULSE_TAIL = 1e-3  # the fast preset truncates its pulse at -60 dB (the image shows 40 dB)
+FAST_PATH_BIN_M = 15e-3  # path-length spacing of the fast preset's attenuation-shaped pulses
+FAST_APERTURE_MARGIN_M = 0.5e-3  # receive elements kept beyond the f-number aperture (fast preset)
+
+
+def coupled_runs(coupled: np.ndarray) -> list[tuple[int, int]]:
+    """The coupled parts of the aperture as (first, last) element indices of each contiguous run."""
+    padded = np.concatenate([[0.0], coupled, [0.0]])
+    edges = np.flatnonzero(np.diff(padded != 0))
+    return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2])]
+
+
+def transmit_aperture(xd: Transducer, x, depth, angles, runs) -> np.ndarray:
+    """The stationary-phase aperture factor (N, A) of each plane wave at lateral x and path depth (N,):
+    the Fresnel integrals across the edges of each coupled run (pitch / 2 beyond its end elements), summed
+    over the runs; 1 + i well inside the insonified zone of the whole array."""
+    k = 2 * np.pi * xd.fc / xd.c
+    s, co = np.sin(angles)[None, :], np.cos(angles)[None, :]
+    depth = depth[:, None]
+    foot = x[:, None] - depth * s / co
+    scale = np.sqrt(k * co ** 3 / depth / np.pi)
+    aperture = np.zeros(foot.shape, np.complex128)
+    for first, last in runs:
+        s_up, c_up = scipy.special.fresnel((xd.element_x[last] + xd.pitch / 2 - foot) * scale)
+        s_lo, c_lo = scipy.special.fresnel((xd.element_x[first] - xd.pitch / 2 - foot) * scale)
+        aperture += (c_up - c_lo) + 1j * (s_up - s_lo)
+    return aperture
+
+
+def plane_wave_transmit(xd: Transducer, pos, angles, elevation: bool, runs):
+    """Narrow-band transmit field at fc of each steered plane wave at each scatterer, by stationary phase
+    over the coupled parts of the aperture (`runs`, see `coupled_runs`): sum_e P_ie exp(i k c delay_e) ~
+    (1/pitch) P(x*) sqrt(pi / phi'') sum_runs F(u_a, u_b) exp(i phi*), x* the element the front comes from,
+    F the Fresnel integral across a run's edges (1 + i inside its insonified zone, a taper and the edge
+    wave outside it). Returns the field (N, A), the first arrival over the runs (N, A) and the transmit
+    path length (N, A)."""
+    k = 2 * np.pi * xd.fc / xd.c
+    pitch = xd.pitch
+    x = pos[:, 0:1]
+    depth = np.maximum(np.hypot(pos[:, 2], pos[:, 1]), xd.small_distance)[:, None]  # 3-D path in the x-z plane
+    s, co = np.sin(angles)[None, :], np.cos(angles)[None, :]
+    offset = np.minimum(xd.element_x[0] * s, xd.element_x[-1] * s)
+    path = depth / co
+    curvature = k * co ** 3 / depth  # phi'' of the phase along the aperture at the foot
+    aperture = transmit_aperture(xd, pos[:, 0], depth[:, 0], angles, runs)
+    u = np.abs(k * xd.seg_length / 2 * s) + 1e-16
+    element = co * np.sin(u) / u / path ** (1.0 if elevation else 0.5)  # obliquity x directivity / spreading
+    sub_array = np.mean(np.cos(k * xd.sub_offset[:, None, None] * s[None]), axis=0)
+    phase = k * (x * s + depth * co - offset)
+    field = (element * sub_array / pitch * np.sqrt(np.pi / curvature) * aperture * np.exp(1j * phase)
+             * np.exp(-xd.atten_np_m_hz * xd.fc * path))
+    arrival = np.full(field.shape, np.inf)
+    for first, last in runs or [(0, len(xd.element_x) - 1)]:
+        edges = (xd.element_x[first], xd.element_x[last])
+        arrival = np.minimum(arrival, np.stack([plane_wave_arrival(xd, a, pos[:, 0], depth[:, 0], edges)
+                                                for a in angles], axis=1))
+    if elevation:
+        factor = np.empty(field.shape, np.complex128)
+        group_path = np.empty(field.shape)
+        elevation_factors(k, pos[:, 1].copy(), path, xd.inv_focus, xd.height, factor, group_path)
+        field *= factor
+        arrival += group_path / xd.c
+    return field, arrival, path
+
+
+@functools.lru_cache(maxsize=8)
+def _pulse_spectra(xd: Transducer, n_fft: int, paths: tuple):
+    """Spectra (len(paths), n_fft) of the baseband two-way pulse after each path length's attenuation
+    (relative to fc), for circular convolution at fs; the pulse is centred on sample 0."""
+    f_base = np.fft.fftfreq(n_fft, 1 / xd.fs)  # baseband frequency f - fc of each bin
+    f = f_base + xd.fc
+    valid = (f > 0) & (f < 2 * xd.fc)
+    out = np.zeros((len(paths), n_fft), np.complex64)
+    for b, path in enumerate(paths):
+        w = xd.pulse_spectrum(f) * xd.probe_spectrum(f) ** 2 * np.exp(-xd.atten_np_m_hz * (f - xd.fc) * path)
+        # h(t) = 2 int conj(W) H e^{i 2 pi (f - fc) t} df; the DFT of its samples at fs is fs times that
+        out[b] = np.where(valid, 2 * xd.fs * np.conj(w) * xd.demodulation_gain(f), 0)
+    return out
+
+
+def fast_iq(xd: Transducer, pos, rc, angles, grid: Grid, elevation: bool, f_number: float, coupled):
+    """Baseband I/Q (E, A, T) on the grid's time window; coupled (E,) 1/0 per element (see
+    `reference_spectra`)."""
+    n, n_el, n_ang = len(pos), len(xd.element_x), len(angles)
+    runs = coupled_runs(coupled)
+    if n == 0 or not runs:
+        return np.zeros((n_el, n_ang, grid.n_samples), np.complex64)
+    # receive elements any pixel near the scatterer can use (f-number aperture, plus a margin)
+    reach = (pos[:, 2] / (2 * f_number) if f_number > 0 else np.full(n, np.inf)) + FAST_APERTURE_MARGIN_M
+    e_lo = np.searchsorted(xd.element_x, pos[:, 0] - reach, side="left").astype(np.int64)
+    e_hi = np.searchsorted(xd.element_x, pos[:, 0] + reach, side="right").astype(np.int64)
+    kc = 2 * np.pi * xd.fc / xd.c
+    resp_rx = np.zeros((n, n_el), np.complex128)
+    rm_rx = np.zeros((n, n_el))
+    kern.receive_responses(pos, xd.element_x, xd.sub_offset, kc, xd.seg_length, xd.small_distance,
+                           1.0 if elevation else 0.5, xd.atten_np_m_hz * xd.fc, elevation, xd.inv_focus,
+                           xd.height, e_lo, e_hi, resp_rx, rm_rx)
+    if len(runs) > 1 or runs[0] != (0, n_el - 1):
+        resp_rx *= coupled[None, :]  # an uncoupled element receives nothing
+    tx_weight, tx_delay, _ = plane_wave_transmit(xd, pos, angles, elevation, runs)
+    tx_weight *= np.where(pos[:, 2] >= 0, rc, 0.0)[:, None] * (1.0 if elevation else xd.element_width)
+
+    # impulses on a padded window (echoes just outside it still ring into it), then one FFT convolution per
+    # attenuation path length; the results are blended by the path length each output time corresponds to
+    pad = int(math.ceil(pulse_support(xd, FAST_PULSE_TAIL) * xd.fs)) + 2
+    n_fft = scipy.fft.next_fast_len(grid.n_samples + 2 * pad)
+    t0 = grid.t_first - pad / xd.fs
+    buf = np.zeros((n_el, n_ang, n_fft), np.complex64)
+    kern.deposit_echoes(buf, t0, xd.fs, xd.c, tx_delay, tx_weight, resp_rx, rm_rx, e_lo, e_hi)
+    spectrum = scipy.fft.fft(buf, axis=-1, workers=worker_threads())
+    t = grid.t_first + np.arange(grid.n_samples) / xd.fs
+    # path length ~ c t less half the largest steering delay (the front leaves the array over that time)
+    path_of_t = np.maximum(0.0, xd.c * (t - 0.5 * float(xd.plane_wave_delays(angles).max())))
+    n_bins = int(math.ceil(path_of_t.max() / FAST_PATH_BIN_M)) + 1 if xd.atten_np_m_hz > 0 else 1
+    pulses = _pulse_spectra(xd, n_fft, tuple(b * FAST_PATH_BIN_M for b in range(n_bins)))
+    # without attenuation one pulse serves every path length
+    blend = (np.clip(1 - np.abs(path_of_t[None, :] / FAST_PATH_BIN_M - np.arange(n_bins)[:, None]), 0, 1)
+             if n_bins > 1 else np.ones((1, grid.n_samples)))
+    iq = np.zeros((n_el, n_ang, grid.n_samples), np.complex64)
+    for b in range(n_bins):
+        if not np.any(blend[b]):
+            continue
+        conv = scipy.fft.ifft(spectrum * pulses[b], axis=-1, workers=worker_threads())[..., pad: pad + grid.n_samples]
+        iq += conv * blend[b].astype(np.float32) if n_bins > 1 else conv
+    return iq
