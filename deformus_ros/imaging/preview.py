@@ -1,6 +1,6 @@
-"""The PSF preview model: the compounded point-spread function of the fast model at a few depths (per
-run), convolved (FFT) with the scatterers binned bilinearly on the image grid, each weighted by its
-elevation factor and placed at its 3-D path; shift-invariant laterally.
+"""The PSF preview model: the compounded point-spread function of the fast model every millimetre in depth
+(per run), convolved (FFT, strip by strip along depth) with the scatterers binned bilinearly on the image
+grid, each weighted by its elevation factor and placed at its 3-D path; shift-invariant laterally.
 
 Coupling: an uncoupled part of the aperture scales each scatterer's echo by the coupled share of its
 transmit (the Fresnel sum over the coupled runs against the whole aperture's, averaged over the transmits)
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.fft
@@ -18,33 +19,49 @@ from ..scene import Acquisition, Probe
 from .beamforming import beamform
 from .fast import coupled_runs, fast_iq, transmit_aperture
 from .grid import image_grid
-from .preview_kernels import bin_on_psf_grids
+from .preview_kernels import bin_on_psf_strips
 from .transducer import Transducer, transducer, worker_threads
 from .transducer_kernels import elevation_factors
 
-PREVIEW_DEPTHS = 8  # depths at which the preview's point-spread function is sampled
+PREVIEW_DEPTH_STEP_M = 1.0e-3  # spacing of the depths at which the preview's point-spread function is sampled
 PREVIEW_HALF_SIZE_M = (1.2e-3, 2.0e-3)  # (axial, lateral) half-size of the preview PSF patch
+
+
+@dataclass(frozen=True)
+class PsfBank:
+    """Point-spread functions at depths rows[k] (pixel rows of the image), each convolving only the strip
+    of (padded) rows strips[k] = [first, stop) its scatterers can occupy."""
+    depths: np.ndarray  # (K,) m
+    half_size: tuple  # (hz, hx) pixels
+    shape: tuple  # the padded image the scatterers are binned on: (H + 2 hz, W + 2 hx)
+    strips: np.ndarray  # (K, 2) int
+    spectra: np.ndarray  # (K, S, L) complex64, each kernel's 2-D spectrum at the strips' FFT size
 
 
 @functools.lru_cache(maxsize=8)
 def _psf_bank(probe: Probe, acquisition: Acquisition, angles: tuple, elevation: bool, attenuation: bool,
-              receive_apodization: str):
-    """Compounded point-spread functions of the fast model for a point on the axis of the crop (y = 0) at
-    PREVIEW_DEPTHS depths, demodulated axially by exp(-2 i kc dz) so that they are smooth (baseband).
-    Returns the depths (K,), the kernels' half-sizes (hz, hx), the padded image shape they convolve and
-    their 2-D spectra (K, ...) at the FFT size of that linear convolution."""
+              receive_apodization: str) -> PsfBank:
+    """Compounded point-spread functions of the fast model for a point on the axis of the crop (y = 0),
+    every PREVIEW_DEPTH_STEP_M in depth, demodulated axially by exp(-2 i kc dz) so that they are smooth
+    (baseband) and divided by the in-plane elevation factor (two-way), which varies too fast with depth in
+    the elevation near field to be interpolated between them: each scatterer gets its own instead."""
     xd = transducer(probe, acquisition, attenuation=attenuation)
     grid = image_grid(probe, acquisition, angles, xd.fs)
     step = acquisition.pixel_size_m
     hz, hx = (int(math.ceil(h / step)) for h in PREVIEW_HALF_SIZE_M)
     col = len(grid.x) // 2
-    rows = np.unique(np.round(np.linspace(hz, len(grid.z) - 1 - hz, PREVIEW_DEPTHS)).astype(int)
-                     .clip(0, len(grid.z) - 1))
+    last = max(hz, len(grid.z) - 1 - hz)
+    rows = np.unique(np.round(np.linspace(hz, last, max(2, int(round((last - hz) * step / PREVIEW_DEPTH_STEP_M)) + 1)))
+                     .astype(int).clip(0, len(grid.z) - 1))
     kc = 2 * np.pi * xd.fc / xd.c
     dz = (np.arange(-hz, hz + 1) * step)[:, None]
+    factor = np.ones((len(rows), 1), np.complex128)
+    if elevation:
+        elevation_factors(kc, np.zeros(len(rows)), grid.z[rows][:, None], xd.inv_focus, xd.height, factor,
+                          np.empty((len(rows), 1)))
     all_coupled = np.ones(len(xd.element_x))
     kernels = []
-    for row in rows:
+    for row, f_on in zip(rows, factor[:, 0]):
         point = np.array([[grid.x[col], 0.0, grid.z[row]]])
         iq = fast_iq(xd, point, np.ones(1), np.asarray(angles), grid, elevation, acquisition.receive_f_number,
                      all_coupled)
@@ -53,11 +70,17 @@ def _psf_bank(probe: Probe, acquisition: Acquisition, angles: tuple, elevation: 
         patch = np.zeros((2 * hz + 1, 2 * hx + 1), np.complex128)
         patch[r0 - row + hz: r1 - row + hz, c0 - col + hx: c1 - col + hx] = beamform(
             xd, iq, grid, rows=slice(r0, r1), cols=slice(c0, c1), receive_apodization=receive_apodization)
-        kernels.append(patch * np.exp(-2j * kc * dz))
+        kernels.append(patch * np.exp(-2j * kc * dz) / np.conj(f_on) ** 2)
     shape = (len(grid.z) + 2 * hz, len(grid.x) + 2 * hx)
-    fft_shape = tuple(scipy.fft.next_fast_len(n + 2 * h) for n, h in zip(shape, (hz, hx)))
+    # kernel k takes the scatterers between its neighbours' depths (the ends: all beyond), in padded rows
+    # (u = row + hz; bilinear binning reaches one row further)
+    first = np.concatenate([[0], rows[:-1] + hz])
+    stop = np.concatenate([rows[1:] + hz + 2, [shape[0]]]).clip(max=shape[0])
+    strips = np.stack([first, stop], axis=1)
+    fft_shape = (scipy.fft.next_fast_len(int(np.max(stop - first)) + 2 * hz),
+                 scipy.fft.next_fast_len(shape[1] + 2 * hx))
     spectra = scipy.fft.fft2(np.array(kernels), fft_shape).astype(np.complex64)
-    return grid.z[rows], (hz, hx), shape, spectra
+    return PsfBank(depths=grid.z[rows], half_size=(hz, hx), shape=shape, strips=strips, spectra=spectra)
 
 
 @functools.lru_cache(maxsize=8)
@@ -97,14 +120,13 @@ def coupling_weight(xd: Transducer, pos, angles, f_number: float, coupled) -> np
 def preview_image(xd: Transducer, pos, rc, probe, acquisition, angles, elevation, attenuation,
                   receive_apodization, coupled):
     """Complex compounded image (H, W) on the acquisition's grid."""
-    depths, (hz, hx), shape, kernel_spectra = _psf_bank(probe, acquisition, tuple(angles), elevation,
-                                                        attenuation, receive_apodization)
-    n_k, fft_shape = len(depths), kernel_spectra.shape[1:]
+    bank = _psf_bank(probe, acquisition, tuple(angles), elevation, attenuation, receive_apodization)
+    (hz, hx), shape, n_k = bank.half_size, bank.shape, len(bank.depths)
     x, z = acquisition.x_m, acquisition.z_m
     step = acquisition.pixel_size_m
     kc = 2 * np.pi * xd.fc / xd.c
     # off the imaging plane the echo travels the 3-D path, scaled and phase-shifted by the elevation
-    # factor (two-way, relative to the in-plane point the PSF bank holds) and delayed by its group delay
+    # factor (two-way; the PSF bank holds none) and delayed by its group delay relative to the in-plane point
     depth = np.maximum(np.hypot(pos[:, 2], pos[:, 1]), xd.small_distance)
     weight = rc * np.exp(-2j * kc * depth)
     if not coupled.all():
@@ -117,22 +139,28 @@ def preview_image(xd: Transducer, pos, rc, probe, acquisition, angles, elevation
         # The table is uniform: index arithmetic instead of np.interp's binary search (10x faster here).
         where = np.clip((in_plane - table_start) / table_step, 0, len(table) - 1.000001)
         below = where.astype(np.int64)
-        frac = (where - below)[:, None]
-        f_on, d_on = (table[below] * (1 - frac) + table[below + 1] * frac).T
-        d_on = d_on.real
-        weight = weight * np.conj(f_off[:, 0] / f_on * in_plane / depth) ** 2
+        frac = where - below
+        d_on = (table[below, 1] * (1 - frac) + table[below + 1, 1] * frac).real
+        weight = weight * np.conj(f_off[:, 0] * in_plane / depth) ** 2
         depth = depth + d_off[:, 0] - d_on
     u = (depth - z[0]) / step + hz
     v = (pos[:, 0] - x[0]) / step + hx
     inside = (u >= 0) & (u < shape[0] - 1) & (v >= 0) & (v < shape[1] - 1) & (pos[:, 2] >= 0)
     u, v, weight, depth = u[inside], v[inside], weight[inside], depth[inside]
-    # each scatterer is split between the two PSF depths around it and the four pixels around it
-    kz = np.interp(depth, depths, np.arange(n_k))
-    grids = np.zeros((n_k,) + shape, np.complex128)
-    bin_on_psf_grids(u, v, kz, weight.astype(np.complex128), grids)
-    total = np.zeros(fft_shape, np.complex64)
+    # each scatterer is split between the two PSF depths around it and the four pixels around it; each
+    # depth's strip is convolved with its PSF and added where it lies (overlap-add along depth)
+    kz = np.interp(depth, bank.depths, np.arange(n_k))
+    strips = np.zeros((n_k, int(np.max(bank.strips[:, 1] - bank.strips[:, 0])), shape[1]), np.complex128)
+    bin_on_psf_strips(u, v, kz, weight.astype(np.complex128), bank.strips[:, 0].copy(), strips)
+    fft_shape = bank.spectra.shape[1:]
+    image = np.zeros((len(z), len(x)), np.complex128)
     for k in range(n_k):
-        if np.any(grids[k]):
-            total += scipy.fft.fft2(grids[k].astype(np.complex64), fft_shape, workers=worker_threads()) * kernel_spectra[k]
-    full = scipy.fft.ifft2(total, workers=worker_threads())
-    return full[2 * hz: 2 * hz + len(z), 2 * hx: 2 * hx + len(x)]
+        first = int(bank.strips[k, 0])
+        if not np.any(strips[k]):
+            continue
+        spectrum = scipy.fft.fft2(strips[k].astype(np.complex64), fft_shape, workers=worker_threads())
+        conv = scipy.fft.ifft2(spectrum * bank.spectra[k], workers=worker_threads())
+        # conv row i is padded row i - hz + first, image row i - 2 hz + first
+        lo, hi = max(0, first - 2 * hz), min(len(z), first - 2 * hz + fft_shape[0])
+        image[lo:hi] += conv[lo - first + 2 * hz: hi - first + 2 * hz, 2 * hx: 2 * hx + len(x)]
+    return image

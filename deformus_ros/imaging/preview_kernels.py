@@ -7,11 +7,12 @@ import numba
 
 
 @numba.njit(cache=True, nogil=True)
-def bin_on_psf_grids(u, v, kz, weight, grids):
+def bin_on_psf_strips(u, v, kz, weight, strip_first, strips):
     """Split each scatterer's complex weight between the two PSF depths around it (kz: fractional index)
-    and the four pixels around (u, v), accumulating into grids (K, H, W). Serial: a fixed summation order
-    keeps frames bit-identical."""
-    n_k = grids.shape[0]
+    and the four pixels around (u, v) (padded image rows, columns), accumulating into the strip of each
+    depth: strips (K, S, W), strip k holding padded rows strip_first[k] + s. Serial: a fixed summation
+    order keeps frames bit-identical."""
+    n_k = strips.shape[0]
     for i in range(u.shape[0]):
         iu, iv = int(math.floor(u[i])), int(math.floor(v[i]))
         fu, fv = u[i] - iu, v[i] - iv
@@ -21,7 +22,8 @@ def bin_on_psf_grids(u, v, kz, weight, grids):
             if k >= n_k or wk == 0.0:
                 continue
             w = weight[i] * wk
-            grids[k, iu, iv] += w * (1 - fu) * (1 - fv)
-            grids[k, iu, iv + 1] += w * (1 - fu) * fv
-            grids[k, iu + 1, iv] += w * fu * (1 - fv)
-            grids[k, iu + 1, iv + 1] += w * fu * fv
+            r = iu - strip_first[k]
+            strips[k, r, iv] += w * (1 - fu) * (1 - fv)
+            strips[k, r, iv + 1] += w * (1 - fu) * fv
+            strips[k, r + 1, iv] += w * fu * (1 - fv)
+            strips[k, r + 1, iv + 1] += w * fu * fv
