@@ -220,3 +220,34 @@ def test_bad_arguments(probe, small_acq):
 
 def test_warm_up_returns_seconds(probe, small_acq):
     assert imaging.warm_up(probe, small_acq, "fast") > 0
+
+
+@pytest.fixture(scope="module")
+def calibrated_speckle(probe, scene):
+    """The three presets on the same unit-echogenicity speckle at the reference density (20 / mm^3, a 3 mm
+    slab that holds the elevation beam at the focus), without attenuation: envelope / reference level."""
+    acq = dataclasses.replace(scene.acquisition, n_plane_waves=3, crop_x_m=(-8 * MM, 8 * MM),
+                              crop_z_m=(4 * MM, 20 * MM))
+    n = int(18 * 3 * 17 * imaging.bmode.REFERENCE_DENSITY_PER_M3 * 1e-9)
+    pos, rc = speckle(np.random.default_rng(12), n, (-9, 9), (3.5, 20.5), (-1.5, 1.5))
+    images = {preset: imaging.simulate_image(pos, rc, probe, acq, preset, attenuation=False)
+              for preset in ("reference", "fast", "preview")}
+    return acq, {preset: image.envelope / image.reference_level for preset, image in images.items()}
+
+
+def test_reference_level_is_the_mean_speckle_envelope_at_the_focus(calibrated_speckle, probe):
+    """The documented 0 dB: speckle of unit echogenicity at the reference density has, at the elevation
+    focus, the mean intensity (4 / pi) reference^2 of fully developed speckle whose mean envelope is the
+    reference level (intensity, not envelope: at 20 / mm^3 the speckle is not fully developed)."""
+    acq, levels = calibrated_speckle
+    focus = np.abs(acq.z_m - probe.elevation_focus_m) <= 1 * MM
+    for preset, level in levels.items():
+        intensity_db = 10 * np.log10(np.mean(level[focus].astype(float) ** 2) * np.pi / 4)
+        assert abs(intensity_db) <= 1.0, (preset, intensity_db)
+
+
+def test_presets_agree_in_mean_speckle_level(calibrated_speckle):
+    _, levels = calibrated_speckle
+    mean_db = {preset: 20 * np.log10(np.mean(level)) for preset, level in levels.items()}
+    for preset in ("fast", "preview"):
+        assert abs(mean_db[preset] - mean_db["reference"]) <= 1.0, mean_db

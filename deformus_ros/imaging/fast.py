@@ -17,7 +17,7 @@ import scipy.special
 
 from . import fast_kernels as kern
 from .grid import Grid, plane_wave_arrival
-from .transducer import Transducer, pulse_support, worker_threads
+from .transducer import Transducer, elevation_band, pulse_support, worker_threads
 from .transducer_kernels import elevation_factors
 
 FAST_PULSE_TAIL = 1e-3  # the fast preset truncates its pulse at -60 dB (the image shows 40 dB)
@@ -79,7 +79,8 @@ def plane_wave_transmit(xd: Transducer, pos, angles, elevation: bool, runs):
     if elevation:
         factor = np.empty(field.shape, np.complex128)
         group_path = np.empty(field.shape)
-        elevation_factors(k, pos[:, 1].copy(), path, xd.inv_focus, xd.height, factor, group_path)
+        elevation_factors(k, pos[:, 1].copy(), path, xd.inv_focus, xd.height, *elevation_band(xd), factor,
+                          group_path)
         field *= factor
         arrival += group_path / xd.c
     return field, arrival, path
@@ -116,7 +117,7 @@ def fast_iq(xd: Transducer, pos, rc, angles, grid: Grid, elevation: bool, f_numb
     rm_rx = np.zeros((n, n_el))
     kern.receive_responses(pos, xd.element_x, xd.sub_offset, kc, xd.seg_length, xd.small_distance,
                            1.0 if elevation else 0.5, xd.atten_np_m_hz * xd.fc, elevation, xd.inv_focus,
-                           xd.height, e_lo, e_hi, resp_rx, rm_rx)
+                           xd.height, *elevation_band(xd), e_lo, e_hi, resp_rx, rm_rx)
     if len(runs) > 1 or runs[0] != (0, n_el - 1):
         resp_rx *= coupled[None, :]  # an uncoupled element receives nothing
     tx_weight, tx_delay, _ = plane_wave_transmit(xd, pos, angles, elevation, runs)

@@ -9,13 +9,13 @@ import math
 import numba
 import numpy as np
 
-from .transducer_kernels import elevation_factor, elevation_group_path, sub_element_geometry
+from .transducer_kernels import band_elevation_factor, elevation_group_path, sub_element_geometry
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
 def receive_responses(pos, x_el, sub_offset, k_center, seg_length, small_distance, spreading_power, atten_np_m,
-                      elevation, inv_focus, height, e_lo, e_hi, resp, rm):
-    """Narrow-band (fc) element responses of the fast preset, for elements e_lo[i] <= e < e_hi[i] only (the
+                      elevation, inv_focus, height, band_k, band_w, e_lo, e_hi, resp, rm):
+    """Narrow-band (fc; the elevation factor's magnitude over the band) element responses of the fast preset, for elements e_lo[i] <= e < e_hi[i] only (the
     receive aperture that can reach the image): resp (N, E) complex; rm (N, E) the echo's receive path: mean
     sub-element distance plus the elevation factor's group delay."""
     n_el = x_el.shape[0]
@@ -36,7 +36,7 @@ def receive_responses(pos, x_el, sub_offset, k_center, seg_length, small_distanc
             s /= n_sub
             rm[i, e] = rmean
             if elevation:
-                s *= elevation_factor(k_center, pos[i, 1], rmean, inv_focus, height)
+                s *= band_elevation_factor(k_center, pos[i, 1], rmean, inv_focus, height, band_k, band_w)
                 rm[i, e] += elevation_group_path(k_center, pos[i, 1], rmean, inv_focus, height)
             resp[i, e] = s
 

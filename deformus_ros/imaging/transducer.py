@@ -122,6 +122,18 @@ def pulse_support(xd: Transducer, tail: float = PULSE_TAIL) -> float:
     return float(np.max(np.abs(t[env > tail * env.max()])))
 
 
+ELEVATION_BAND_NODES = 9  # frequencies over the pulse's band at which a narrow-band model weighs the elevation
+
+
+@functools.lru_cache(maxsize=8)
+def elevation_band(xd: Transducer) -> tuple[np.ndarray, np.ndarray]:
+    """Wavenumbers (J,) across the two-way pulse's band (fc (1 -+ bandwidth)) and the weights (J,) of its
+    power spectrum there, summing to 1: what `band_elevation_factor` averages over."""
+    f = xd.fc * (1 + xd.bandwidth * np.linspace(-1, 1, ELEVATION_BAND_NODES))
+    power = np.abs(xd.pulse_spectrum(f) * xd.probe_spectrum(f) ** 2) ** 2
+    return 2 * np.pi * f / xd.c, power / power.sum()
+
+
 def worker_threads() -> int:
     """Threads for the FFTs and the reference sum: numba's setting, at most the machine's cores."""
     return max(1, min(numba.get_num_threads(), os.cpu_count() or 1))

@@ -72,13 +72,30 @@ def elevation_group_path(k, y, rm, inv_focus, height):
     return cmath.phase(hi * lo.conjugate()) / (2 * dk)
 
 
+@numba.njit(cache=True, nogil=True)
+def band_elevation_factor(k, y, rm, inv_focus, height, band_k, band_w):
+    """The elevation factor a narrow-band model should use: the phase of elevation_factor at k, the
+    magnitude that keeps the echo's energy over the pulse's band, (sum_j w_j |E(k_j)|^4)^(1/4) (two-way,
+    weights w_j the pulse's power spectrum at band_k, summing to 1). In the elevation near field |E| varies
+    fast with frequency, and its value at fc alone is off by several dB."""
+    e = elevation_factor(k, y, rm, inv_focus, height)
+    energy = 0.0
+    for j in range(band_k.shape[0]):
+        a = abs(elevation_factor(band_k[j], y, rm, inv_focus, height))
+        energy += band_w[j] * a * a * a * a
+    magnitude = abs(e)
+    if magnitude == 0.0:
+        return complex(energy ** 0.25, 0.0)
+    return e * (energy ** 0.25 / magnitude)
+
+
 @numba.njit(cache=True, nogil=True, parallel=True)
-def elevation_factors(k, y, rm, inv_focus, height, out, group_path):
-    """elevation_factor (and elevation_group_path) for y (N,) at distances rm (N, K) -> out, group_path
-    (N, K)."""
+def elevation_factors(k, y, rm, inv_focus, height, band_k, band_w, out, group_path):
+    """band_elevation_factor (and elevation_group_path) for y (N,) at distances rm (N, K) -> out,
+    group_path (N, K)."""
     for i in numba.prange(rm.shape[0]):
         for j in range(rm.shape[1]):
-            out[i, j] = elevation_factor(k, y[i], rm[i, j], inv_focus, height)
+            out[i, j] = band_elevation_factor(k, y[i], rm[i, j], inv_focus, height, band_k, band_w)
             group_path[i, j] = elevation_group_path(k, y[i], rm[i, j], inv_focus, height)
 
 
