@@ -251,3 +251,19 @@ def test_presets_agree_in_mean_speckle_level(calibrated_speckle):
     mean_db = {preset: 20 * np.log10(np.mean(level)) for preset, level in levels.items()}
     for preset in ("fast", "preview"):
         assert abs(mean_db[preset] - mean_db["reference"]) <= 1.0, mean_db
+
+
+def test_display_options_from_the_scene(scene_path):
+    from deformus_ros.scene import SceneError, load_scene
+    acq = load_scene(scene_path, ["acquisition.gain_dB=-3", "acquisition.tgc_depths_mm=[5, 15]",
+                                  "acquisition.tgc_gains_dB=[1, 4.5]"]).acquisition
+    assert acq.gain_db == -3.0 and acq.tgc_depths_m == pytest.approx((5 * MM, 15 * MM))
+    assert acq.tgc_gains_db == (1.0, 4.5) and acq.normalize_per_frame is False
+    np.testing.assert_allclose(imaging.bmode.time_gain_db(acq, np.array([0, 10, 20]) * MM), [1, 2.75, 4.5])
+    for override, message in (("acquisition.gain_dB=90", r"acquisition.gain_dB: got 90, expected in \[-60, 60\]"),
+                              ("acquisition.tgc_gains_dB=[0, 1]", "one gain per depth of tgc_depths_mm"),
+                              ("acquisition.tgc_depths_mm=[0, 10, 5]", "strictly increasing depths"),
+                              ("acquisition.tgc_depths_mm=[-1, 10, 20]", "depths >= 0 mm"),
+                              ("acquisition.normalize_per_frame=1", "true or false")):
+        with pytest.raises(SceneError, match=message):
+            load_scene(scene_path, [override])

@@ -36,6 +36,13 @@ acquisition:
   receive_f_number: 1.5
   elevation_slab_mm: 5
   preset: fast
+  # Display, as on a scanner: 0 dB is the mean envelope of unit-echogenicity speckle at 20 /mm^3 at the
+  # elevation focus without attenuation, shown 20 dB below white. The attenuation (0.5 dB/cm/MHz, ~14 dB
+  # two-way at the focus) is made up by the gain; the TGC evens out the rest along depth.
+  gain_dB: 14
+  tgc_depths_mm: [0, 10, 20]
+  tgc_gains_dB: [0, 0, 2]
+  normalize_per_frame: false
 friction:
   tau0_kPa: 0.5
   alpha: 0.3
