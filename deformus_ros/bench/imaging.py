@@ -6,8 +6,9 @@ Paper configuration: L11-5v, 21 plane waves over +-10 deg, 40 dB, the 30 x 20 mm
 scatterers uniform over the crop and a 1 mm elevation slab (the paper's count is 20 / mm^3 over ~1 mm),
 N(0, 1) amplitudes. Per preset:
 median time per frame (JIT compile and per-run tables excluded, reported apart as warm-up), envelope
-correlation to `reference`, and the speckle metrics (KL to the fitted Rayleigh law, envelope SNR) over
-x in +-12 mm, z in 9..11 mm (a band: there is no TGC and the mean varies with depth). Then pymust side by
+correlation to `reference`, mean envelope against `reference`'s (raw, in each preset's own units) and
+against its calibrated 0 dB, and the speckle metrics (KL to the fitted Rayleigh law, envelope SNR) over
+x in +-12 mm, z in 9..11 mm (a band: the envelope's mean varies with depth). Then pymust side by
 side on a reduced configuration (SIMUS + rf2iq + DASMTX per transmit, compounded) against our `reference`
 on the same scatterers, with the envelope correlation.
 Set OPENBLAS_NUM_THREADS=1 (done here unless already set): pymust's timings depend on it.
@@ -26,6 +27,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from deformus_ros import imaging  # noqa: E402
+from deformus_ros.imaging.pymust_chain import pymust_image  # noqa: E402
 from deformus_ros.metrics import envelope_snr, image_correlation, rayleigh_kl_divergence  # noqa: E402
 from deformus_ros.paths import default_scene_path  # noqa: E402
 from deformus_ros.scene import load_scene  # noqa: E402
@@ -71,53 +73,37 @@ def presets_on_paper_configuration(quick: bool) -> dict:
         if preset == "reference":
             reference_env = image.envelope
         region = _speckle_region(acq, image.envelope)
+        if preset == "reference":
+            reference_mean = float(np.mean(image.envelope))
         rows[preset] = {"seconds_per_frame": median, "runs": times, "warm_up_seconds": warm,
                         "stage_seconds": image.stage_seconds,
+                        # mean envelope against reference's: raw (each preset's own units) and calibrated
+                        "raw_level_db": 20 * np.log10(np.mean(image.envelope) / reference_mean),
+                        "calibrated_level_db": 20 * np.log10(np.mean(image.envelope) / image.reference_level),
                         "correlation_to_reference": image_correlation(image.envelope, reference_env),
                         "rayleigh_kl": rayleigh_kl_divergence(region), "envelope_snr": envelope_snr(region)}
     return {"scatterers": PAPER_SCATTERERS, "plane_waves": acq.n_plane_waves, "presets": rows}
 
 
 def pymust_side_by_side(quick: bool) -> dict:
-    import pymust
-
     scene = load_scene(SCENE)
     probe = scene.probe
     n_scat, n_angles = (500, 2) if quick else (2000, 3)
     acq = dataclasses.replace(scene.acquisition, n_plane_waves=n_angles)
     pos, rc = scatterers(acq, n_scat, seed=1)
-    param = pymust.getparam("L11-5v")
-    param.fs = acq.sampling_factor * param.fc
-    param.attenuation = acq.attenuation_db_cm_mhz
-    param.c = acq.speed_of_sound_m_s
-    xx, zz = np.meshgrid(acq.x_m, acq.z_m)
-    simus_s = das_s = 0.0
-    iq_sum = 0
-    for angle in acq.steering_angles_rad:
-        delays = pymust.txdelay(param, angle)
-        t = time.perf_counter()
-        rf, _ = pymust.simus(*(v.reshape(1, -1) for v in (pos[:, 0], pos[:, 1], pos[:, 2], rc)), delays,
-                             param.copy())
-        simus_s += time.perf_counter() - t
-        t = time.perf_counter()
-        das_param = param.copy()
-        das_param.fnumber = acq.receive_f_number
-        das = pymust.dasmtx(1j * np.array(rf.shape), xx, zz, delays, das_param, "linear")
-        iq = pymust.rf2iq(rf, param.copy())
-        iq_sum = iq_sum + (das @ iq.flatten(order="F")).reshape(xx.shape, order="F")
-        das_s += time.perf_counter() - t
+    theirs = pymust_image(pos, rc, acq)
     imaging.warm_up(probe, acq, "reference")
     ours_s, _, image = _timed(lambda: imaging.simulate_image(pos, rc, probe, acq, "reference"), 1 if quick else 3)
     fast_s, _, fast = _timed(lambda: imaging.simulate_image(pos, rc, probe, acq, "fast"), 3)
-    envelope = np.abs(iq_sum)
+    simus_s, das_s = theirs.simus_seconds, theirs.beamform_seconds
     return {"scatterers": n_scat, "plane_waves": n_angles, "pymust_simus_seconds": simus_s,
             "pymust_beamform_seconds": das_s, "reference_seconds": ours_s,
             "reference_rf_seconds": image.stage_seconds["rf"], "fast_seconds": fast_s,
             "ratio_pymust_to_reference": (simus_s + das_s) / ours_s,
             "ratio_simus_to_reference_rf": simus_s / image.stage_seconds["rf"],
             "ratio_pymust_to_fast": (simus_s + das_s) / fast_s,
-            "envelope_correlation_reference_pymust": image_correlation(image.envelope, envelope),
-            "envelope_correlation_fast_pymust": image_correlation(fast.envelope, envelope)}
+            "envelope_correlation_reference_pymust": image_correlation(image.envelope, theirs.envelope),
+            "envelope_correlation_fast_pymust": image_correlation(fast.envelope, theirs.envelope)}
 
 
 def run(quick: bool = False) -> dict:
@@ -130,11 +116,13 @@ def print_report(result: dict) -> None:
     paper = result["paper"]
     print(f"Paper configuration: {paper['scatterers']} scatterers, {paper['plane_waves']} plane waves, "
           f"OPENBLAS_NUM_THREADS={result['openblas_threads']}, {result['cpu_count']} CPUs")
-    print(f"{'preset':<10} {'s/frame':>9} {'warm-up s':>10} {'corr ref':>9} {'KL':>7} {'SNR':>6}   runs (s)")
+    print(f"{'preset':<10} {'s/frame':>9} {'warm-up s':>10} {'corr ref':>9} {'dB raw':>7} {'dB cal':>7} {'KL':>7} "
+          f"{'SNR':>6}   runs (s)")
     for name, row in paper["presets"].items():
         runs = " ".join(f"{t:.3f}" for t in row["runs"])
         print(f"{name:<10} {row['seconds_per_frame']:>9.3f} {row['warm_up_seconds']:>10.2f} "
-              f"{row['correlation_to_reference']:>9.4f} {row['rayleigh_kl']:>7.4f} "
+              f"{row['correlation_to_reference']:>9.4f} {row['raw_level_db']:>7.2f} {row['calibrated_level_db']:>7.2f} "
+              f"{row['rayleigh_kl']:>7.4f} "
               f"{row['envelope_snr']:>6.3f}   {runs}")
     pm = result["pymust"]
     print(f"\npymust side by side: {pm['scatterers']} scatterers, {pm['plane_waves']} plane waves")
@@ -162,7 +150,9 @@ def preset_rows(quick: bool):
     paper = presets_on_paper_configuration(quick)
     rows = [{"preset": name, "scatterers": paper["scatterers"], "plane waves": paper["plane_waves"],
              "s/frame": row["seconds_per_frame"], "warm-up s": row["warm_up_seconds"],
-             "envelope corr. to reference": row["correlation_to_reference"], "KL": row["rayleigh_kl"],
+             "envelope corr. to reference": row["correlation_to_reference"],
+             "mean level re reference dB (raw)": row["raw_level_db"],
+             "mean level dB re 0 dB calibration": row["calibrated_level_db"], "KL": row["rayleigh_kl"],
              "SNR": row["envelope_snr"]} for name, row in paper["presets"].items()]
     return rows, ["The paper's configuration: L11-5v, 21 plane waves over +-10 deg, 40 dB, 12.9k scatterers over "
                   "the 30 x 20 mm crop and a 1 mm slab; speckle band x +-12 mm, depth 9..11 mm."]
