@@ -17,7 +17,7 @@ import scipy.special
 
 from . import fast_kernels as kern
 from .grid import Grid, plane_wave_arrival
-from .transducer import Transducer, elevation_band, pulse_support, worker_threads
+from .transducer import Transducer, band_table, pulse_support, worker_threads
 from .transducer_kernels import elevation_factors
 
 FAST_PULSE_TAIL = 1e-3  # the fast preset truncates its pulse at -60 dB (the image shows 40 dB)
@@ -30,6 +30,13 @@ def coupled_runs(coupled: np.ndarray) -> list[tuple[int, int]]:
     padded = np.concatenate([[0.0], coupled, [0.0]])
     edges = np.flatnonzero(np.diff(padded != 0))
     return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2])]
+
+
+def narrow_band_table(xd: Transducer, pos, angles):
+    """The band-magnitude table (see `band_table`) covering every transmit and receive path of `pos`."""
+    half_array = (xd.element_x[-1] - xd.element_x[0]) / 2 + xd.element_width
+    farthest = np.hypot(np.hypot(pos[:, 2], pos[:, 1]), np.abs(pos[:, 0]) + half_array)
+    return band_table(xd, float(np.max(np.abs(pos[:, 1]))), float(np.max(farthest) / np.min(np.cos(angles))))
 
 
 def transmit_aperture(xd: Transducer, x, depth, angles, runs) -> np.ndarray:
@@ -79,8 +86,8 @@ def plane_wave_transmit(xd: Transducer, pos, angles, elevation: bool, runs):
     if elevation:
         factor = np.empty(field.shape, np.complex128)
         group_path = np.empty(field.shape)
-        elevation_factors(k, pos[:, 1].copy(), path, xd.inv_focus, xd.height, *elevation_band(xd), factor,
-                          group_path)
+        elevation_factors(k, pos[:, 1].copy(), path, xd.inv_focus, xd.height, *narrow_band_table(xd, pos, angles),
+                          factor, group_path)
         field *= factor
         arrival += group_path / xd.c
     return field, arrival, path
@@ -117,7 +124,7 @@ def fast_iq(xd: Transducer, pos, rc, angles, grid: Grid, elevation: bool, f_numb
     rm_rx = np.zeros((n, n_el))
     kern.receive_responses(pos, xd.element_x, xd.sub_offset, kc, xd.seg_length, xd.small_distance,
                            1.0 if elevation else 0.5, xd.atten_np_m_hz * xd.fc, elevation, xd.inv_focus,
-                           xd.height, *elevation_band(xd), e_lo, e_hi, resp_rx, rm_rx)
+                           xd.height, *narrow_band_table(xd, pos, angles), e_lo, e_hi, resp_rx, rm_rx)
     if len(runs) > 1 or runs[0] != (0, n_el - 1):
         resp_rx *= coupled[None, :]  # an uncoupled element receives nothing
     tx_weight, tx_delay, _ = plane_wave_transmit(xd, pos, angles, elevation, runs)

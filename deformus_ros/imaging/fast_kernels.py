@@ -14,7 +14,7 @@ from .transducer_kernels import band_elevation_factor, elevation_group_path, sub
 
 @numba.njit(cache=True, nogil=True, parallel=True)
 def receive_responses(pos, x_el, sub_offset, k_center, seg_length, small_distance, spreading_power, atten_np_m,
-                      elevation, inv_focus, height, band_k, band_w, e_lo, e_hi, resp, rm):
+                      elevation, inv_focus, height, table, dy, r0, dr, e_lo, e_hi, resp, rm):
     """Narrow-band (fc; the elevation factor's magnitude over the band) element responses of the fast preset, for elements e_lo[i] <= e < e_hi[i] only (the
     receive aperture that can reach the image): resp (N, E) complex; rm (N, E) the echo's receive path: mean
     sub-element distance plus the elevation factor's group delay."""
@@ -36,7 +36,7 @@ def receive_responses(pos, x_el, sub_offset, k_center, seg_length, small_distanc
             s /= n_sub
             rm[i, e] = rmean
             if elevation:
-                s *= band_elevation_factor(k_center, pos[i, 1], rmean, inv_focus, height, band_k, band_w)
+                s *= band_elevation_factor(k_center, pos[i, 1], rmean, inv_focus, height, table, dy, r0, dr)
                 rm[i, e] += elevation_group_path(k_center, pos[i, 1], rmean, inv_focus, height)
             resp[i, e] = s
 

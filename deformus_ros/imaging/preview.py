@@ -20,7 +20,7 @@ from .beamforming import beamform
 from .fast import coupled_runs, fast_iq, transmit_aperture
 from .grid import image_grid
 from .preview_kernels import bin_on_psf_strips
-from .transducer import Transducer, elevation_band, transducer, worker_threads
+from .transducer import Transducer, band_table, transducer, worker_threads
 from .transducer_kernels import elevation_factors
 
 PREVIEW_DEPTH_STEP_M = 1.0e-3  # spacing of the depths at which the preview's point-spread function is sampled
@@ -58,7 +58,7 @@ def _psf_bank(probe: Probe, acquisition: Acquisition, angles: tuple, elevation: 
     factor = np.ones((len(rows), 1), np.complex128)
     if elevation:
         elevation_factors(kc, np.zeros(len(rows)), grid.z[rows][:, None], xd.inv_focus, xd.height,
-                          *elevation_band(xd), factor, np.empty((len(rows), 1)))
+                          *band_table(xd, 0.0, float(grid.z[-1])), factor, np.empty((len(rows), 1)))
     all_coupled = np.ones(len(xd.element_x))
     kernels = []
     for row, f_on in zip(rows, factor[:, 0]):
@@ -92,7 +92,7 @@ def _in_plane_elevation(xd: Transducer, max_depth_m: float):
     depth = np.arange(xd.small_distance, max_depth_m + 1e-3, step)
     factor, path = np.empty((len(depth), 1), np.complex128), np.empty((len(depth), 1))
     elevation_factors(2 * np.pi * xd.fc / xd.c, np.zeros(len(depth)), depth[:, None], xd.inv_focus,
-                      xd.height, *elevation_band(xd), factor, path)
+                      xd.height, *band_table(xd, 0.0, float(depth[-1])), factor, path)
     return float(depth[0]), step, np.column_stack([factor[:, 0], path[:, 0]])
 
 
@@ -123,6 +123,8 @@ def preview_image(xd: Transducer, pos, rc, probe, acquisition, angles, elevation
     bank = _psf_bank(probe, acquisition, tuple(angles), elevation, attenuation, receive_apodization)
     (hz, hx), shape, n_k = bank.half_size, bank.shape, len(bank.depths)
     x, z = acquisition.x_m, acquisition.z_m
+    if len(pos) == 0:
+        return np.zeros((len(z), len(x)), np.complex128)
     step = acquisition.pixel_size_m
     kc = 2 * np.pi * xd.fc / xd.c
     # off the imaging plane the echo travels the 3-D path, scaled and phase-shifted by the elevation
@@ -134,8 +136,8 @@ def preview_image(xd: Transducer, pos, rc, probe, acquisition, angles, elevation
     if elevation:
         in_plane = np.maximum(pos[:, 2], xd.small_distance)
         f_off, d_off = np.empty((len(pos), 1), np.complex128), np.empty((len(pos), 1))
-        elevation_factors(kc, pos[:, 1].copy(), depth[:, None], xd.inv_focus, xd.height, *elevation_band(xd),
-                          f_off, d_off)
+        elevation_factors(kc, pos[:, 1].copy(), depth[:, None], xd.inv_focus, xd.height,
+                          *band_table(xd, float(np.max(np.abs(pos[:, 1]))), float(np.max(depth))), f_off, d_off)
         table_start, table_step, table = _in_plane_elevation(xd, float(acquisition.crop_z_m[1]))
         # The table is uniform: index arithmetic instead of np.interp's binary search (10x faster here).
         where = np.clip((in_plane - table_start) / table_step, 0, len(table) - 1.000001)

@@ -123,15 +123,36 @@ def pulse_support(xd: Transducer, tail: float = PULSE_TAIL) -> float:
 
 
 ELEVATION_BAND_NODES = 9  # frequencies over the pulse's band at which a narrow-band model weighs the elevation
+BAND_TABLE_STEP_M = (25e-6, 50e-6)  # (elevation, distance) spacing of the band-magnitude table
+BAND_TABLE_ROUNDING_M = (0.5e-3, 5e-3)  # its extent is rounded up to these, so that a run reuses it
 
 
-@functools.lru_cache(maxsize=8)
 def elevation_band(xd: Transducer) -> tuple[np.ndarray, np.ndarray]:
     """Wavenumbers (J,) across the two-way pulse's band (fc (1 -+ bandwidth)) and the weights (J,) of its
-    power spectrum there, summing to 1: what `band_elevation_factor` averages over."""
+    power spectrum there, summing to 1."""
     f = xd.fc * (1 + xd.bandwidth * np.linspace(-1, 1, ELEVATION_BAND_NODES))
     power = np.abs(xd.pulse_spectrum(f) * xd.probe_spectrum(f) ** 2) ** 2
     return 2 * np.pi * f / xd.c, power / power.sum()
+
+
+def band_table(xd: Transducer, max_elevation_m: float, max_distance_m: float):
+    """The elevation factor's band magnitude (see `band_magnitudes`) tabulated over |y| <= max_elevation_m
+    and distances up to max_distance_m (rounded up): (table, dy, r0, dr), the arguments the narrow-band
+    kernels take."""
+    (ry, rr) = BAND_TABLE_ROUNDING_M
+    return _band_table(xd, ry * max(1, math.ceil(max_elevation_m / ry - 1e-9)),
+                       rr * max(1, math.ceil(max_distance_m / rr - 1e-9)))
+
+
+@functools.lru_cache(maxsize=8)
+def _band_table(xd: Transducer, y_max: float, r_max: float):
+    from .transducer_kernels import band_magnitudes
+    dy, dr = BAND_TABLE_STEP_M
+    ys = np.arange(int(math.ceil(y_max / dy)) + 2) * dy
+    rs = xd.small_distance + np.arange(int(math.ceil((r_max - xd.small_distance) / dr)) + 2) * dr
+    table = np.empty((len(ys), len(rs)))
+    band_magnitudes(*elevation_band(xd), ys, rs, xd.inv_focus, xd.height, table)
+    return table, dy, float(rs[0]), dr
 
 
 def worker_threads() -> int:

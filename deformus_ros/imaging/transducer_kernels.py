@@ -72,30 +72,44 @@ def elevation_group_path(k, y, rm, inv_focus, height):
     return cmath.phase(hi * lo.conjugate()) / (2 * dk)
 
 
+@numba.njit(cache=True, nogil=True, parallel=True)
+def band_magnitudes(band_k, band_w, ys, rs, inv_focus, height, out):
+    """The elevation factor's magnitude over the pulse's band, (sum_j w_j |E(k_j)|^4)^(1/4) (two-way
+    energy, weights w_j summing to 1), on the grid ys (Y,) x rs (R,) -> out (Y, R)."""
+    for i in numba.prange(ys.shape[0]):
+        for j in range(rs.shape[0]):
+            energy = 0.0
+            for n in range(band_k.shape[0]):
+                a = abs(elevation_factor(band_k[n], ys[i], rs[j], inv_focus, height))
+                energy += band_w[n] * a * a * a * a
+            out[i, j] = energy ** 0.25
+
+
 @numba.njit(cache=True, nogil=True)
-def band_elevation_factor(k, y, rm, inv_focus, height, band_k, band_w):
-    """The elevation factor a narrow-band model should use: the phase of elevation_factor at k, the
-    magnitude that keeps the echo's energy over the pulse's band, (sum_j w_j |E(k_j)|^4)^(1/4) (two-way,
-    weights w_j the pulse's power spectrum at band_k, summing to 1). In the elevation near field |E| varies
-    fast with frequency, and its value at fc alone is off by several dB."""
+def band_elevation_factor(k, y, rm, inv_focus, height, table, dy, r0, dr):
+    """The elevation factor a narrow-band model uses: its phase at k, its magnitude over the pulse's band
+    (bilinear in `table`, band_magnitudes on |y| = n dy, r = r0 + m dr). In the elevation near field |E|
+    varies fast with frequency, and its value at fc alone is off by several dB."""
     e = elevation_factor(k, y, rm, inv_focus, height)
-    energy = 0.0
-    for j in range(band_k.shape[0]):
-        a = abs(elevation_factor(band_k[j], y, rm, inv_focus, height))
-        energy += band_w[j] * a * a * a * a
+    u = min(max(abs(y) / dy, 0.0), table.shape[0] - 1.000001)
+    v = min(max((rm - r0) / dr, 0.0), table.shape[1] - 1.000001)
+    iu, iv = int(u), int(v)
+    fu, fv = u - iu, v - iv
+    m = ((1 - fu) * ((1 - fv) * table[iu, iv] + fv * table[iu, iv + 1])
+         + fu * ((1 - fv) * table[iu + 1, iv] + fv * table[iu + 1, iv + 1]))
     magnitude = abs(e)
     if magnitude == 0.0:
-        return complex(energy ** 0.25, 0.0)
-    return e * (energy ** 0.25 / magnitude)
+        return complex(m, 0.0)
+    return e * (m / magnitude)
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def elevation_factors(k, y, rm, inv_focus, height, band_k, band_w, out, group_path):
+def elevation_factors(k, y, rm, inv_focus, height, table, dy, r0, dr, out, group_path):
     """band_elevation_factor (and elevation_group_path) for y (N,) at distances rm (N, K) -> out,
     group_path (N, K)."""
     for i in numba.prange(rm.shape[0]):
         for j in range(rm.shape[1]):
-            out[i, j] = band_elevation_factor(k, y[i], rm[i, j], inv_focus, height, band_k, band_w)
+            out[i, j] = band_elevation_factor(k, y[i], rm[i, j], inv_focus, height, table, dy, r0, dr)
             group_path[i, j] = elevation_group_path(k, y[i], rm[i, j], inv_focus, height)
 
 
