@@ -225,14 +225,18 @@ def test_warm_up_returns_seconds(probe, small_acq):
 @pytest.fixture(scope="module")
 def calibrated_speckle(probe, scene):
     """The three presets on the same unit-echogenicity speckle at the reference density (20 / mm^3, a 3 mm
-    slab that holds the elevation beam at the focus), without attenuation: envelope / reference level."""
-    acq = dataclasses.replace(scene.acquisition, n_plane_waves=3, crop_x_m=(-8 * MM, 8 * MM),
-                              crop_z_m=(4 * MM, 20 * MM))
-    n = int(18 * 3 * 17 * imaging.bmode.REFERENCE_DENSITY_PER_M3 * 1e-9)
-    pos, rc = speckle(np.random.default_rng(12), n, (-9, 9), (3.5, 20.5), (-1.5, 1.5))
-    images = {preset: imaging.simulate_image(pos, rc, probe, acq, preset, attenuation=False)
-              for preset in ("reference", "fast", "preview")}
-    return acq, {preset: image.envelope / image.reference_level for preset, image in images.items()}
+    slab that holds the elevation beam at the focus), without attenuation, two realisations: each preset's
+    envelope / its reference level."""
+    acq = dataclasses.replace(scene.acquisition, n_plane_waves=3, crop_x_m=(-14 * MM, 14 * MM),
+                              crop_z_m=(2 * MM, 20 * MM))
+    n = int(30 * 3 * 19 * imaging.bmode.REFERENCE_DENSITY_PER_M3 * 1e-9)
+    levels = {"reference": [], "fast": [], "preview": []}
+    for seed in (12, 13):
+        pos, rc = speckle(np.random.default_rng(seed), n, (-15, 15), (1.5, 20.5), (-1.5, 1.5))
+        for preset, realisations in levels.items():
+            image = imaging.simulate_image(pos, rc, probe, acq, preset, attenuation=False)
+            realisations.append(image.envelope / image.reference_level)
+    return acq, {preset: np.array(realisations) for preset, realisations in levels.items()}
 
 
 def test_reference_level_is_the_mean_speckle_envelope_at_the_focus(calibrated_speckle, probe):
@@ -242,7 +246,7 @@ def test_reference_level_is_the_mean_speckle_envelope_at_the_focus(calibrated_sp
     acq, levels = calibrated_speckle
     focus = np.abs(acq.z_m - probe.elevation_focus_m) <= 1 * MM
     for preset, level in levels.items():
-        intensity_db = 10 * np.log10(np.mean(level[focus].astype(float) ** 2) * np.pi / 4)
+        intensity_db = 10 * np.log10(np.mean(level[:, focus].astype(float) ** 2) * np.pi / 4)
         assert abs(intensity_db) <= 1.0, (preset, intensity_db)
 
 
@@ -251,6 +255,23 @@ def test_presets_agree_in_mean_speckle_level(calibrated_speckle):
     mean_db = {preset: 20 * np.log10(np.mean(level)) for preset, level in levels.items()}
     for preset in ("fast", "preview"):
         assert abs(mean_db[preset] - mean_db["reference"]) <= 1.0, mean_db
+
+
+def test_no_depth_bands_beyond_the_reference(calibrated_speckle):
+    """The mean log level per millimetre of depth (both realisations) steps between neighbouring
+    millimetres no more than 0.5 dB beyond the reference's own steps (the PSF preview once showed bands at
+    its PSF depths)."""
+    acq, levels = calibrated_speckle
+    band = np.floor(acq.z_m / MM + 1e-9).astype(int)
+    depths = np.unique(band)
+
+    def steps(level):
+        log = 20 * np.log10(np.maximum(level, 1e-30))
+        return np.diff([np.mean(log[:, band == d]) for d in depths])
+
+    for preset in ("fast", "preview"):
+        excess = np.abs(steps(levels[preset]) - steps(levels["reference"]))
+        assert excess.max() <= 0.5, (preset, np.round(excess, 2))
 
 
 def test_display_options_from_the_scene(scene_path):

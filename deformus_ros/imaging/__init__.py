@@ -36,7 +36,7 @@ from .fast import fast_iq
 from .grid import image_grid, within_reach
 from .preview import preview_image
 from .reference import reference_iq, reference_signals
-from .transducer import transducer
+from .transducer import transducer as _transducer
 
 
 class ImagingError(RuntimeError):
@@ -120,7 +120,7 @@ def _complex_image(preset, xd, pos, rc, probe, acquisition, angles, elevation, a
 def reference_level(probe: Probe, acquisition: Acquisition, preset: str, angles: tuple, elevation: bool,
                     receive_apodization: str) -> float:
     """The calibrated 0 dB of this preset and run (see `bmode`), computed once per run."""
-    xd = transducer(probe, acquisition, attenuation=False)
+    xd = _transducer(probe, acquisition, attenuation=False)
     all_coupled = np.ones(len(xd.element_x))
 
     def point_image(acq, position):
@@ -149,7 +149,7 @@ def simulate_image(positions_probe_m, amplitudes, probe: Probe, acquisition: Acq
         raise ValueError(f"receive_apodization: got {receive_apodization!r}, expected one of {RECEIVE_APODIZATIONS}")
     coupled = _coupling(coupled_elements, probe.n_elements)
     angles = transmit_angles(acquisition, compounding)
-    xd = transducer(probe, acquisition, attenuation=attenuation)
+    xd = _transducer(probe, acquisition, attenuation=attenuation)
     pos, rc = _scatterers(positions_probe_m, amplitudes, elevation)
     seconds = {}
     image = _complex_image(preset, xd, pos, rc, probe, acquisition, angles, elevation, attenuation,
@@ -171,7 +171,7 @@ def simulate_rf(positions_probe_m, amplitudes, probe: Probe, acquisition: Acquis
     """Reference-model RF (real, (A, T, E) as pymust's (T, E) per transmit) on t_first + n / fs, or the
     baseband I/Q (complex) when `baseband`. The RF equals n_fft x pymust's (pymust's irfft normalisation).
     n_samples=None: up to the last echo."""
-    xd = transducer(probe, acquisition, attenuation=attenuation, fs_hz=fs_hz)
+    xd = _transducer(probe, acquisition, attenuation=attenuation, fs_hz=fs_hz)
     pos, rc = _scatterers(positions_probe_m, amplitudes, elevation)
     coupled = _coupling(coupled_elements, probe.n_elements)
     angles = np.atleast_1d(np.asarray(angles_rad, float))

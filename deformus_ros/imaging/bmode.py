@@ -53,8 +53,16 @@ def speckle_reference_level(point_image, probe: Probe, acquisition: Acquisition,
     z = calibration_depth(probe)
     pixel_area = acq.pixel_size_m ** 2
 
+    # Speckle has scatterers at every sub-pixel position, and a sampled PSF's energy depends on where the
+    # point falls between pixels (most for the binned preview): average two axial positions a quarter
+    # pixel either side of a pixel centre, a quarter pixel off the lateral centre.
+    centre_x = acq.x_m[np.argmin(np.abs(acq.x_m))] + acq.pixel_size_m / 4
+    centre_z = acq.z_m[np.argmin(np.abs(acq.z_m - z))]
+    offsets_z = centre_z + np.array([-1, 1]) * acq.pixel_size_m / 4
+
     def plane_energy(y):
-        return float(np.sum(np.abs(point_image(acq, np.array([0.0, y, z]))) ** 2)) * pixel_area
+        return float(np.mean([np.sum(np.abs(point_image(acq, np.array([centre_x, y, zz]))) ** 2)
+                              for zz in offsets_z])) * pixel_area
 
     if not elevation:
         return math.sqrt(math.pi / 4 * REFERENCE_DENSITY_PER_M3 * acquisition.elevation_slab_m * plane_energy(0.0))

@@ -8,6 +8,7 @@ and of its receive aperture; the PSF's shape stays the whole aperture's.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -46,22 +47,28 @@ def _psf_bank(probe: Probe, acquisition: Acquisition, angles: tuple, elevation: 
     (baseband) and divided by the in-plane elevation factor (two-way), which varies too fast with depth in
     the elevation near field to be interpolated between them: each scatterer gets its own instead."""
     xd = transducer(probe, acquisition, attenuation=attenuation)
-    grid = image_grid(probe, acquisition, angles, xd.fs)
     step = acquisition.pixel_size_m
     hz, hx = (int(math.ceil(h / step)) for h in PREVIEW_HALF_SIZE_M)
+    z, n_rows = acquisition.z_m, len(acquisition.z_m)
+    rows = np.unique(np.round(np.linspace(0, n_rows - 1, max(2, int(round((n_rows - 1) * step
+                                                                       / PREVIEW_DEPTH_STEP_M)) + 1))).astype(int))
+    # The PSFs are beamformed on the crop grown by a patch's half-height above (as far as the probe face)
+    # and below, so that the first and last depths have whole patches too; the pixels stay the crop's.
+    pitch = (acquisition.crop_z_m[1] - acquisition.crop_z_m[0]) / n_rows
+    above = min(hz, int(math.floor(acquisition.crop_z_m[0] / pitch + 1e-9)))
+    grown = dataclasses.replace(acquisition, pixel_size_m=pitch,
+                                crop_z_m=(acquisition.crop_z_m[0] - above * pitch, acquisition.crop_z_m[1] + hz * pitch))
+    grid = image_grid(probe, grown, angles, xd.fs)
     col = len(grid.x) // 2
-    last = max(hz, len(grid.z) - 1 - hz)
-    rows = np.unique(np.round(np.linspace(hz, last, max(2, int(round((last - hz) * step / PREVIEW_DEPTH_STEP_M)) + 1)))
-                     .astype(int).clip(0, len(grid.z) - 1))
     kc = 2 * np.pi * xd.fc / xd.c
     dz = (np.arange(-hz, hz + 1) * step)[:, None]
     factor = np.ones((len(rows), 1), np.complex128)
     if elevation:
-        elevation_factors(kc, np.zeros(len(rows)), grid.z[rows][:, None], xd.inv_focus, xd.height,
+        elevation_factors(kc, np.zeros(len(rows)), z[rows][:, None], xd.inv_focus, xd.height,
                           *band_table(xd, 0.0, float(grid.z[-1])), factor, np.empty((len(rows), 1)))
     all_coupled = np.ones(len(xd.element_x))
     kernels = []
-    for row, f_on in zip(rows, factor[:, 0]):
+    for row, f_on in zip(rows + above, factor[:, 0]):
         point = np.array([[grid.x[col], 0.0, grid.z[row]]])
         iq = fast_iq(xd, point, np.ones(1), np.asarray(angles), grid, elevation, acquisition.receive_f_number,
                      all_coupled)
@@ -71,7 +78,7 @@ def _psf_bank(probe: Probe, acquisition: Acquisition, angles: tuple, elevation: 
         patch[r0 - row + hz: r1 - row + hz, c0 - col + hx: c1 - col + hx] = beamform(
             xd, iq, grid, rows=slice(r0, r1), cols=slice(c0, c1), receive_apodization=receive_apodization)
         kernels.append(patch * np.exp(-2j * kc * dz) / np.conj(f_on) ** 2)
-    shape = (len(grid.z) + 2 * hz, len(grid.x) + 2 * hx)
+    shape = (n_rows + 2 * hz, len(acquisition.x_m) + 2 * hx)
     # kernel k takes the scatterers between its neighbours' depths (the ends: all beyond), in padded rows
     # (u = row + hz; bilinear binning reaches one row further)
     first = np.concatenate([[0], rows[:-1] + hz])
@@ -80,7 +87,7 @@ def _psf_bank(probe: Probe, acquisition: Acquisition, angles: tuple, elevation: 
     fft_shape = (scipy.fft.next_fast_len(int(np.max(stop - first)) + 2 * hz),
                  scipy.fft.next_fast_len(shape[1] + 2 * hx))
     spectra = scipy.fft.fft2(np.array(kernels), fft_shape).astype(np.complex64)
-    return PsfBank(depths=grid.z[rows], half_size=(hz, hx), shape=shape, strips=strips, spectra=spectra)
+    return PsfBank(depths=z[rows], half_size=(hz, hx), shape=shape, strips=strips, spectra=spectra)
 
 
 @functools.lru_cache(maxsize=8)
