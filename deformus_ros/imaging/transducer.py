@@ -129,7 +129,7 @@ BAND_TABLE_ROUNDING_M = (0.5e-3, 5e-3)  # its extent is rounded up to these, so 
 
 def elevation_band(xd: Transducer) -> tuple[np.ndarray, np.ndarray]:
     """Wavenumbers (J,) across the two-way pulse's band (fc (1 -+ bandwidth)) and the weights (J,) of its
-    power spectrum there, summing to 1."""
+    power spectrum there, summing to 1 (before attenuation)."""
     f = xd.fc * (1 + xd.bandwidth * np.linspace(-1, 1, ELEVATION_BAND_NODES))
     power = np.abs(xd.pulse_spectrum(f) * xd.probe_spectrum(f) ** 2) ** 2
     return 2 * np.pi * f / xd.c, power / power.sum()
@@ -151,7 +151,9 @@ def _band_table(xd: Transducer, y_max: float, r_max: float):
     ys = np.arange(int(math.ceil(y_max / dy)) + 2) * dy
     rs = xd.small_distance + np.arange(int(math.ceil((r_max - xd.small_distance) / dr)) + 2) * dr
     table = np.empty((len(ys), len(rs)))
-    band_magnitudes(*elevation_band(xd), ys, rs, xd.inv_focus, xd.height, table)
+    band_k, power = elevation_band(xd)
+    # amplitude exp(-a f r) = exp(-a c k r / (2 pi))
+    band_magnitudes(band_k, power, xd.atten_np_m_hz * xd.c / (2 * np.pi), ys, rs, xd.inv_focus, xd.height, table)
     return table, dy, float(rs[0]), dr
 
 

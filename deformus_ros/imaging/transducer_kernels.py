@@ -73,16 +73,21 @@ def elevation_group_path(k, y, rm, inv_focus, height):
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def band_magnitudes(band_k, band_w, ys, rs, inv_focus, height, out):
-    """The elevation factor's magnitude over the pulse's band, (sum_j w_j |E(k_j)|^4)^(1/4) (two-way
-    energy, weights w_j summing to 1), on the grid ys (Y,) x rs (R,) -> out (Y, R)."""
-    for i in numba.prange(ys.shape[0]):
-        for j in range(rs.shape[0]):
+def band_magnitudes(band_k, band_power, atten_np_m_k, ys, rs, inv_focus, height, out):
+    """The elevation factor's magnitude over the echo's band, (sum_j w_j |E(k_j)|^4)^(1/4) (two-way
+    energy), on the grid ys (Y,) x rs (R,) -> out (Y, R). The weights are the pulse's power spectrum at
+    band_k after the two-way attenuation over 2 r (atten_np_m_k: Np per m per unit wavenumber), summing
+    to 1: attenuation moves the echo's band down, where the elevation factor differs."""
+    for j in range(rs.shape[0]):
+        total = 0.0
+        for n in range(band_k.shape[0]):
+            total += band_power[n] * math.exp(-4 * atten_np_m_k * band_k[n] * rs[j])
+        for i in numba.prange(ys.shape[0]):
             energy = 0.0
             for n in range(band_k.shape[0]):
                 a = abs(elevation_factor(band_k[n], ys[i], rs[j], inv_focus, height))
-                energy += band_w[n] * a * a * a * a
-            out[i, j] = energy ** 0.25
+                energy += band_power[n] * math.exp(-4 * atten_np_m_k * band_k[n] * rs[j]) * a * a * a * a
+            out[i, j] = (energy / total) ** 0.25
 
 
 @numba.njit(cache=True, nogil=True)
