@@ -171,3 +171,64 @@ def pymust_rows(quick: bool):
              "envelope corr. to pymust": pm["envelope_correlation_fast_pymust"]}]
     return rows, [f"{pm['scatterers']} scatterers, {pm['plane_waves']} plane waves, OPENBLAS_NUM_THREADS="
                   f"{os.environ.get('OPENBLAS_NUM_THREADS')}; run side by side in one process."]
+
+
+def _fitted_exponent(sizes, seconds) -> float:
+    """Slope of log(seconds) against log(size), least squares."""
+    return float(np.polyfit(np.log(sizes), np.log(seconds), 1)[0])
+
+
+def scaling_rows(quick: bool):
+    """`deformus bench` section: how each preset's cost grows with scatterer count, plane waves and image
+    size (pixels), one axis at a time from a base configuration, with the fitted log-log exponent."""
+    scene = load_scene(SCENE)
+    probe, base = scene.probe, dataclasses.replace(scene.acquisition, n_plane_waves=7)
+    base_scatterers = 2000 if quick else 4000
+    axes = {"scatterers": (1000, 2000, 4000) if quick else (2000, 4000, 8000, 16000),
+            "plane waves": (3, 7) if quick else (3, 7, 11, 21),
+            "image width mm": (10, 20) if quick else (10, 15, 20, 30)}
+    presets = ("preview", "fast", "reference")
+    rows = []
+    for preset in presets:
+        for axis, values in axes.items():
+            sizes, times = [], []
+            for value in values:
+                acq, n = base, base_scatterers
+                if axis == "scatterers":
+                    n = value
+                elif axis == "plane waves":
+                    acq = dataclasses.replace(base, n_plane_waves=value)
+                else:
+                    acq = dataclasses.replace(base, crop_x_m=(-value * MM / 2, value * MM / 2))
+                pos, rc = scatterers(acq, n, seed=2)
+                imaging.warm_up(probe, acq, preset)
+                repeats = 1 if preset == "reference" or quick else 3
+                seconds, _, _ = _timed(lambda: imaging.simulate_image(pos, rc, probe, acq, preset), repeats)
+                size = value if axis != "image width mm" else len(acq.x_m) * len(acq.z_m)
+                sizes.append(size)
+                times.append(seconds)
+            rows.append({"preset": preset, "axis": axis if axis != "image width mm" else "pixels",
+                         "sizes": " ".join(f"{s:g}" for s in sizes), "s/frame": " ".join(f"{t:.3g}" for t in times),
+                         "fitted exponent": _fitted_exponent(sizes, times)})
+    return rows, [f"Base: {base_scatterers} scatterers (1 mm slab over the crop), 7 plane waves, the 30 x 20 mm crop "
+                  "at 0.1 mm (image size: crop width 10..30 mm); one axis varied at a time; medians, JIT and "
+                  "per-run tables excluded. Exponent: slope of log time against log size."]
+
+
+def plot_scaling(rows: list[dict], path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    axes_names = list(dict.fromkeys(r["axis"] for r in rows))
+    fig, axes = plt.subplots(1, len(axes_names), figsize=(4.2 * len(axes_names), 3.6), dpi=110)
+    for ax, name in zip(np.atleast_1d(axes), axes_names):
+        for r in (r for r in rows if r["axis"] == name):
+            sizes = [float(v) for v in r["sizes"].split()]
+            times = [float(v) for v in r["s/frame"].split()]
+            ax.loglog(sizes, times, "o-", label=f"{r['preset']} (exponent {r['fitted exponent']:.2f})")
+        ax.set(title=f"cost against {name}", xlabel=name, ylabel="seconds per frame")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,6 +1,8 @@
 """The bench's sections: each returns (rows, notes) for one axis of the accuracy/time trade-off."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from . import PAPER_TABLE_1, median_seconds
@@ -142,6 +144,11 @@ def presets(quick: bool):
     return preset_rows(quick)
 
 
+def imaging_scaling(quick: bool):
+    from .imaging import scaling_rows
+    return scaling_rows(quick)
+
+
 def pymust(quick: bool):
     from .imaging import pymust_rows
     return pymust_rows(quick)
@@ -221,7 +228,7 @@ def latency(quick: bool):
 
 SECTIONS = [("Scatterer map", scatterer_map), ("End-to-end frames", end_to_end),
             ("Scatterer density (paper Table 1)", density), ("Imaging presets", presets),
-            ("pymust side by side", pymust),
+            ("Imaging cost scaling", imaging_scaling), ("pymust side by side", pymust),
             ("Plane waves", plane_waves), ("FEM mesh level", mesh_levels), ("Effects", effects),
             ("Paper Table 2: uniformity", paper_table_2), ("Paper Fig. 2: vessel under indentation", paper_fig_2),
             ("Paper Fig. 3: elevational coherence", paper_fig_3), ("Paper Fig. 4: friction", paper_fig_4),
@@ -261,3 +268,6 @@ def plot_tradeoffs(results: dict, path) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+    if "Imaging cost scaling" in s:
+        from .imaging import plot_scaling
+        plot_scaling(s["Imaging cost scaling"]["rows"], Path(path).with_name("imaging_scaling.png"))
