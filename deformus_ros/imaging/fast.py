@@ -84,12 +84,14 @@ def plane_wave_transmit(xd: Transducer, pos, angles, elevation: bool, runs):
         arrival = np.minimum(arrival, np.stack([plane_wave_arrival(xd, a, pos[:, 0], depth[:, 0], edges)
                                                 for a in angles], axis=1))
     if elevation:
-        factor = np.empty(field.shape, np.complex128)
-        group_path = np.empty(field.shape)
-        elevation_factors(k, pos[:, 1].copy(), path, xd.inv_focus, xd.height, *narrow_band_table(xd, pos, angles),
-                          factor, group_path)
-        field *= factor
-        arrival += group_path / xd.c
+        # the path depends on |angle| only: a symmetric steering range needs half the evaluations
+        cosines, which = np.unique(co[0], return_inverse=True)
+        factor = np.empty((len(pos), len(cosines)), np.complex128)
+        group_path = np.empty(factor.shape)
+        elevation_factors(k, pos[:, 1].copy(), depth / cosines[None, :], xd.inv_focus, xd.height,
+                          *narrow_band_table(xd, pos, angles), factor, group_path)
+        field *= factor[:, which]
+        arrival += group_path[:, which] / xd.c
     return field, arrival, path
 
 
