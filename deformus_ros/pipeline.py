@@ -189,10 +189,13 @@ class Simulator:
             echoing = scatterers.amplitudes != 0  # anechoic scatterers cost imaging time and add nothing
             positions_probe = pose.to_probe(scatterers.positions_m[echoing])
             amplitudes = scatterers.amplitudes[echoing]
-        with timer("imaging"):
-            image = imaging.simulate_image(positions_probe, amplitudes, probe, scene.acquisition, self.preset,
-                                           elevation=effects.elevation, attenuation=effects.attenuation,
-                                           compounding=effects.compounding)
+        try:
+            with timer("imaging"):
+                image = imaging.simulate_image(positions_probe, amplitudes, probe, scene.acquisition, self.preset,
+                                               elevation=effects.elevation, attenuation=effects.attenuation,
+                                               compounding=effects.compounding, coupled_elements=coupled)
+        except imaging.ImagingError as e:  # a non-finite image is refused, never shown black
+            raise PoseError(f"imaging: {e}") from e
         stage_seconds = dict(timer.seconds)
         for name, seconds in image.stage_seconds.items():
             stage_seconds[f"imaging.{name}"] = seconds

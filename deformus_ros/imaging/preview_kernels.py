@@ -1,0 +1,29 @@
+"""Numba kernel of the PSF preview model (see `preview.py`)."""
+from __future__ import annotations
+
+import math
+
+import numba
+
+
+@numba.njit(cache=True, nogil=True)
+def bin_on_psf_strips(u, v, kz, weight, strip_first, strips):
+    """Split each scatterer's complex weight between the two PSF depths around it (kz: fractional index)
+    and the four pixels around (u, v) (padded image rows, columns), accumulating into the strip of each
+    depth: strips (K, S, W), strip k holding padded rows strip_first[k] + s. Serial: a fixed summation
+    order keeps frames bit-identical."""
+    n_k = strips.shape[0]
+    for i in range(u.shape[0]):
+        iu, iv = int(math.floor(u[i])), int(math.floor(v[i]))
+        fu, fv = u[i] - iu, v[i] - iv
+        k_lo = min(int(math.floor(kz[i])), n_k - 1)
+        fk = kz[i] - k_lo
+        for k, wk in ((k_lo, 1.0 - fk), (k_lo + 1, fk)):
+            if k >= n_k or wk == 0.0:
+                continue
+            w = weight[i] * wk
+            r = iu - strip_first[k]
+            strips[k, r, iv] += w * (1 - fu) * (1 - fv)
+            strips[k, r, iv + 1] += w * (1 - fu) * fv
+            strips[k, r + 1, iv] += w * fu * (1 - fv)
+            strips[k, r + 1, iv + 1] += w * fu * fv
