@@ -60,6 +60,24 @@ def test_a_tilted_probe_couples_only_where_it_touches(simulator):
         assert np.array_equal(run, np.arange(run[0], run[-1] + 1))
         assert run[0] == 0 or run[-1] == scene.probe.n_elements - 1
     assert np.all(gel[no_gel])
+    # The image shows tissue under the coupled end only.
+    frame = simulator.render(deformation)
+    shallow = frame.z_m < 5e-3
+    coupled_x = scene.probe.element_x_m[gel]
+    under_coupled = (frame.x_m >= coupled_x.min()) & (frame.x_m <= coupled_x.max())
+    far_end = np.abs(frame.x_m - scene.probe.element_x_m[~gel].mean()) < 1.5e-3
+    assert frame.envelope[np.ix_(shallow, far_end)].mean() < 0.1 * frame.envelope[np.ix_(shallow, under_coupled)].mean()
+
+
+def test_a_non_finite_image_is_refused_not_shown_black(simulator, monkeypatch):
+    from deformus_ros import imaging
+
+    def non_finite(*args, **kwargs):
+        raise imaging.ImagingError("envelope: 3 of 60000 values are not finite")
+
+    monkeypatch.setattr(imaging, "simulate_image", non_finite)
+    with pytest.raises(PoseError, match="imaging: envelope: 3 of 60000 values are not finite"):
+        simulator.simulate(tilted_pose_mm([0, 0, -1]))
 
 
 def test_rigid_scene_never_meshes_even_when_indented(scene_path, monkeypatch):

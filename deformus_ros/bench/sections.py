@@ -226,6 +226,11 @@ def latency(quick: bool):
         "pipeline = the next pose's mechanics overlaps this pose's imaging."]
 
 
+def sweep(quick: bool):
+    from .sweep import sweep_rows
+    return sweep_rows(quick)
+
+
 SECTIONS = [("Scatterer map", scatterer_map), ("End-to-end frames", end_to_end),
             ("Scatterer density (paper Table 1)", density), ("Imaging presets", presets),
             ("Imaging cost scaling", imaging_scaling), ("pymust side by side", pymust),
@@ -233,11 +238,6 @@ SECTIONS = [("Scatterer map", scatterer_map), ("End-to-end frames", end_to_end),
             ("Paper Table 2: uniformity", paper_table_2), ("Paper Fig. 2: vessel under indentation", paper_fig_2),
             ("Paper Fig. 3: elevational coherence", paper_fig_3), ("Paper Fig. 4: friction", paper_fig_4),
             ("Sweep: contact anywhere", sweep), ("Node latency", latency)]
-
-
-def sweep(quick: bool):
-    from .sweep import sweep_rows
-    return sweep_rows(quick)
 
 
 def plot_tradeoffs(results: dict, path) -> None:
