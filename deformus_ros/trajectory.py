@@ -1,7 +1,8 @@
 """Stamped probe trajectories: read from YAML, CSV or MCAP; the paper's §3.2 demo sequence.
 
 YAML: `poses: [{stamp_s, position_mm: [x, y, z], orientation_wxyz: [w, x, y, z]}, ...]` (optional
-top-level `frame_id`). CSV: a header `stamp_s,x_mm,y_mm,z_mm,qw,qx,qy,qz`, one pose a row. MCAP:
+top-level `frame_id`, and `generator`: how it was made, ignored by readers). CSV: a header
+`stamp_s,x_mm,y_mm,z_mm,qw,qx,qy,qz`, one pose a row. MCAP:
 `geometry_msgs/PoseStamped` on `/probe/pose`. Poses are in the tracker frame; `to_phantom` applies the scene's
 tracker -> phantom transform. A pose that fails validation is kept as an error, not dropped silently: the
 simulation reports it and goes on with the next.
@@ -127,11 +128,16 @@ def _stamp_ns(stamp_s: float, where: str) -> int:
     return int(round(stamp_s * 1e9))
 
 
-def write_yaml(path: str | Path, poses: list[StampedPose]) -> None:
+def write_yaml(path: str | Path, poses: list[StampedPose], generator: dict | None = None) -> None:
+    """`generator`: how the trajectory was made (kind, seed, drawn parameters), kept as a top-level
+    `generator` mapping that readers ignore."""
     items = [{"stamp_s": float(p.stamp_ns * 1e-9), "position_mm": [round(float(v) * 1e3, 9) for v in p.position_m],
               "orientation_wxyz": [float(v) for v in p.orientation_wxyz]} for p in poses]
-    Path(path).write_text(yaml.safe_dump({"frame_id": poses[0].frame_id if poses else "tracker",
-                                          "poses": items}, sort_keys=False))
+    document = {"frame_id": poses[0].frame_id if poses else "tracker"}
+    if generator is not None:
+        document["generator"] = generator
+    document["poses"] = items
+    Path(path).write_text(yaml.safe_dump(document, sort_keys=False))
 
 
 def paper_indentation_sequence(scene: Scene, frames: int = 5, step_mm: float = 1.0, tilt_deg: float = 30.0,
