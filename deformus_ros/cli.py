@@ -1,4 +1,4 @@
-"""The `deformus` command: check-scene, frame, simulate, demo, bench, node, replay.
+"""The `deformus` command: check-scene, frame, simulate, demo, bench, node, replay, trajectories, dataset.
 
 Exit status 0 on success, 2 on invalid input (scene, pose, trajectory), with the error on stderr.
 """
@@ -208,6 +208,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="small sizes (minutes), as run in the test suite")
     p.add_argument("--out", type=Path, default=Path("bench/results"))
     p.set_defaults(run=cmd_bench)
+
+    from .dataset.engine import add_dataset_parser
+    from .trajectory_generator import add_trajectories_parser
+    add_trajectories_parser(sub, _scene_arguments)
+    add_dataset_parser(sub, _scene_arguments)
 
     for name, target in (("node", "main"), ("replay", "replay_main")):
         p = sub.add_parser(name, help=f"the ROS 2 {'simulator node' if name == 'node' else 'pose replay'}",
