@@ -137,17 +137,18 @@ def plan(paths: list[Path], root: Path) -> tuple[list[Job], dict[str, dict], dic
 
 
 # --------------------------------------------------------------------------------------------- Ray
-def connect(address: str | None, cpus: int, threads_per_worker: int):
-    """A local Ray instance with `cpus` CPUs (started here), or the cluster at `address`. Returns the ray
-    module and whether this call started Ray (and so must shut it down)."""
+def connect(address: str | None, cpus: int):
+    """The Ray session to run on: this process's own if it already has one (a notebook's `ray.init`), else a
+    local instance with `cpus` CPUs started here, or the cluster at `address`. Returns the ray module and
+    whether this call started the session (and so must shut it down)."""
     import logging
 
     import ray
-    runtime_env = {"env_vars": {name: str(threads_per_worker) for name in _THREAD_VARIABLES}}
-    options = dict(include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
-                   runtime_env=runtime_env)
+    if ray.is_initialized():
+        return ray, False
+    options = dict(log_to_driver=False, logging_level=logging.WARNING)
     if address is None:
-        ray.init(num_cpus=cpus, **options)
+        ray.init(num_cpus=cpus, include_dashboard=False, **options)
         return ray, True
     if address != "auto":
         check_reachable(address)
@@ -155,7 +156,7 @@ def connect(address: str | None, cpus: int, threads_per_worker: int):
 
     def attach():
         try:
-            ray.init(address=address, **{k: v for k, v in options.items() if k != "include_dashboard"})
+            ray.init(address=address, **options)
             outcome["ok"] = True
         except Exception as e:  # ConnectionError, RuntimeError, ValueError: all mean "not a usable cluster"
             outcome["error"] = e
@@ -166,7 +167,7 @@ def connect(address: str | None, cpus: int, threads_per_worker: int):
     if "ok" not in outcome:
         reason = outcome.get("error") or f"no answer within {CONNECT_TIMEOUT_S:g} s"
         raise DatasetError(f"--address {address}: cannot attach to a Ray cluster there: {reason}")
-    return ray, False
+    return ray, True
 
 
 def check_reachable(address: str, timeout_s: float = 5.0) -> None:
@@ -228,7 +229,7 @@ def run_dataset(scene, preset: str, trajectories: str, out: str | Path, *, worke
     ray, started_ray, count = None, False, 0
     if jobs:  # connect first: an unreachable cluster leaves the output directory as it was
         count = workers or max(1, len(os.sched_getaffinity(0)) // threads_per_worker)
-        ray, started_ray = connect(address, count * threads_per_worker, threads_per_worker)
+        ray, started_ray = connect(address, count * threads_per_worker)
         if address is not None and workers is None:
             count = max(1, int(ray.cluster_resources().get("CPU", 1)) // threads_per_worker)
     summary.workers = count
@@ -259,7 +260,9 @@ def run_dataset(scene, preset: str, trajectories: str, out: str | Path, *, worke
 def _schedule(ray, scene, preset, jobs, root, records, count, threads, max_attempts, bar, summary) -> None:
     """One trajectory in flight per worker; a dead worker is replaced and its trajectory queued again."""
     from ray.exceptions import RayActorError
-    actor_class = ray.remote(num_cpus=threads, max_restarts=0)(TrajectoryWorker)
+    # Kernel threads = the worker's CPUs, so that workers side by side do not oversubscribe a node.
+    runtime_env = {"env_vars": {name: str(threads) for name in _THREAD_VARIABLES}}
+    actor_class = ray.remote(num_cpus=threads, max_restarts=0, runtime_env=runtime_env)(TrajectoryWorker)
     scene_ref = ray.put(scene)
     queue = deque(jobs)
     slots = [_Slot(actor_class.remote(scene_ref, preset)) for _ in range(min(count, len(jobs)))]
