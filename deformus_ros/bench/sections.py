@@ -219,13 +219,18 @@ def latency(quick: bool):
         "pipeline = the next pose's mechanics overlaps this pose's imaging."]
 
 
+def dataset_throughput(quick: bool):
+    from .dataset import run
+    return run(quick)
+
+
 SECTIONS = [("Scatterer map", scatterer_map), ("End-to-end frames", end_to_end),
             ("Scatterer density (paper Table 1)", density), ("Imaging presets", presets),
             ("pymust side by side", pymust),
             ("Plane waves", plane_waves), ("FEM mesh level", mesh_levels), ("Effects", effects),
             ("Paper Table 2: uniformity", paper_table_2), ("Paper Fig. 2: vessel under indentation", paper_fig_2),
             ("Paper Fig. 3: elevational coherence", paper_fig_3), ("Paper Fig. 4: friction", paper_fig_4),
-            ("Node latency", latency)]
+            ("Node latency", latency), ("Dataset on Ray", dataset_throughput)]
 
 
 def plot_tradeoffs(results: dict, path) -> None:

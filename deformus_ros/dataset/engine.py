@@ -148,7 +148,7 @@ def connect(address: str | None, cpus: int):
         return ray, False
     options = dict(log_to_driver=False, logging_level=logging.WARNING)
     if address is None:
-        ray.init(num_cpus=cpus, include_dashboard=False, **options)
+        ray.init(address="local", num_cpus=cpus, include_dashboard=False, **options)  # never a stale cluster file
         return ray, True
     if address != "auto":
         check_reachable(address)
