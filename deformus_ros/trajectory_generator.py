@@ -125,7 +125,8 @@ def _distribution_from_dict(raw: dict, source: str) -> TrajectoryDistribution:
         return (float(value[0]), float(value[1]))
 
     def number(key, value, low=0.0):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < low:
+        if (isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)
+                or value < low):
             raise GeneratorError(f"{source}: {key}: got {value!r}, expected a finite number >= {low:g}")
         return float(value)
 
@@ -175,8 +176,8 @@ def check_feasible(scene: Scene, kind: str, d: TrajectoryDistribution) -> None:
     usable = min(box.size_x_m, box.size_y_m) - 2 * margin
     if probe.face_length_m > usable:
         raise GeneratorError(f"margin_mm: got {d.margin_mm:g}; the {probe.face_length_m * 1e3:g} mm probe face "
-                             f"does not fit on the {box.size_x_m * 1e3:g} x {box.size_y_m * 1e3:g} mm surface with "
-                             "that margin on both sides")
+                             f"does not fit on the {box.size_x_m * 1e3:g} x {box.size_y_m * 1e3:g} mm surface "
+                             "with that margin on both sides")
     if d.indentation_mm[1] * 1e-3 >= box.depth_m / 2:
         raise GeneratorError(f"indentation_mm: got {list(d.indentation_mm)}; expected less than half the "
                              f"phantom's depth ({box.depth_m * 1e3 / 2:g} mm)")
@@ -185,8 +186,8 @@ def check_feasible(scene: Scene, kind: str, d: TrajectoryDistribution) -> None:
         longest = max(box.size_x_m, box.size_y_m) - 2 * margin - probe.face_width_m - _tilt_reach(scene, d)
         if d.path_length_mm[1] * 1e-3 > longest:
             raise GeneratorError(f"path_length_mm: got {list(d.path_length_mm)}; a straight sweep of the "
-                                 f"{probe.face_length_m * 1e3:g} x {probe.face_width_m * 1e3:g} mm face fits at most "
-                                 f"{max(longest, 0) * 1e3:.1f} mm on the {box.size_x_m * 1e3:g} x "
+                                 f"{probe.face_length_m * 1e3:g} x {probe.face_width_m * 1e3:g} mm face fits at "
+                                 f"most {max(longest, 0) * 1e3:.1f} mm on the {box.size_x_m * 1e3:g} x "
                                  f"{box.size_y_m * 1e3:g} mm surface (margin {d.margin_mm:g} mm)")
 
 
@@ -285,7 +286,8 @@ def motion_poses(scene: Scene, motion: Motion, rotations: np.ndarray) -> list[Po
     for i, rotation in enumerate(rotations):
         target = np.array([motion.xy_m[i, 0], motion.xy_m[i, 1], 0.0])
         # Pushed well into the tissue along the beam, then moved back by stage B to first contact.
-        touching = back_project(scene.probe, scene.box, Pose(target + rotation[:, 2] * 0.01, rotation)).reference_pose
+        pushed = Pose(target + rotation[:, 2] * 0.01, rotation)
+        touching = back_project(scene.probe, scene.box, pushed).reference_pose
         poses.append(Pose(touching.position_m + rotation[:, 2] * motion.indentation_m[i], rotation))
     return poses
 

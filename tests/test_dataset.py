@@ -35,8 +35,8 @@ RAY = str(Path(sys.executable).parent / "ray")
 
 
 def _cli(*args, timeout=600):
-    return subprocess.run([sys.executable, "-m", "deformus_ros.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout, cwd=REPO, env=ENV)
+    return subprocess.run([sys.executable, "-m", "deformus_ros.cli", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, cwd=REPO, env=ENV)
 
 
 def _free_port() -> int:
@@ -115,7 +115,8 @@ def _fields(msg):
 
 
 def _without_timings(diagnostics):
-    return [(s.name, s.level, s.message, [(kv.key, kv.value) for kv in s.values if not kv.key.startswith(TIMING_KEYS)])
+    return [(s.name, s.level, s.message,
+             [(kv.key, kv.value) for kv in s.values if not kv.key.startswith(TIMING_KEYS)])
             for s in diagnostics.status]
 
 
@@ -148,7 +149,8 @@ def test_each_mcap_is_what_a_serial_simulate_writes(built, name, tmp_path):
             assert _without_timings(msg) == _without_timings(serial_msg)
         else:
             assert _fields(msg) == _fields(serial_msg)  # poses and images: every field, every pixel
-    assert {k: ours.metadata[k] for k in ("scene", "software")} == {k: theirs.metadata[k] for k in ("scene", "software")}
+    for record in ("scene", "software"):
+        assert ours.metadata[record] == theirs.metadata[record]
 
 
 def test_the_index_has_a_row_per_frame_pointing_at_its_image(built):
@@ -177,7 +179,8 @@ def test_the_index_has_a_row_per_frame_pointing_at_its_image(built):
             assert row["indentation_m"] * 1e3 == pytest.approx(float(values["indentation_mm"]), abs=1e-4)
             if values["contact_force_n"] != "none":
                 force = [float(v) for v in values["contact_force_n"].split()]
-                np.testing.assert_allclose([row["force_x_n"], row["force_y_n"], row["force_z_n"]], force, rtol=1e-5)
+                ours = [row["force_x_n"], row["force_y_n"], row["force_z_n"]]
+                np.testing.assert_allclose(ours, force, rtol=1e-5)
     assert any(r["in_contact"] and r["force_z_n"] != 0 for r in table)
 
 
@@ -207,16 +210,15 @@ def test_resume_skips_finished_work_and_redoes_a_damaged_file(built, ray_head, t
     trajectories, out, _ = built
     copy = tmp_path / "out"
     shutil.copytree(out, copy)
-    refused = _cli("dataset", "--trajectories", trajectories / "*.yaml", "--out", copy, "--preset", PRESET, *SCENE_SET)
+    inputs = ["--trajectories", trajectories / "*.yaml", "--out", copy]
+    refused = _cli("dataset", *inputs, "--preset", PRESET, *SCENE_SET)
     assert refused.returncode == 2 and "already holds a dataset" in refused.stderr and "--resume" in refused.stderr
-    other = _cli("dataset", "--trajectories", trajectories / "*.yaml", "--out", copy, "--preset", "fast", "--resume",
-                 *SCENE_SET)
+    other = _cli("dataset", *inputs, "--preset", "fast", "--resume", *SCENE_SET)
     assert other.returncode == 2 and "made with preset 'preview', this run has 'fast'" in other.stderr
     kept = {n: record_path(copy, n).stat().st_mtime_ns for n in ("a_sweep", "c_badpose")}
     damaged = mcap_path(copy, "b_press")
     damaged.write_bytes(damaged.read_bytes()[:-1])
-    again = _cli("dataset", "--trajectories", trajectories / "*.yaml", "--out", copy, "--preset", PRESET, "--resume",
-                 "--address", ray_head, *SCENE_SET)
+    again = _cli("dataset", *inputs, "--preset", PRESET, "--resume", "--address", ray_head, *SCENE_SET)
     assert again.returncode == 1, again.stderr  # d_broken is tried again and fails again
     assert "1 simulated now" in again.stdout and "2 already done" in again.stdout
     assert {n: record_path(copy, n).stat().st_mtime_ns for n in kept} == kept
@@ -248,9 +250,9 @@ def test_a_sigkilled_worker_loses_nothing_written_and_its_trajectory_is_redone(r
                                                           "c": ("sweep", 6, SHORT)})
     out = tmp_path / "out"
     driver = subprocess.Popen([sys.executable, "-m", "deformus_ros.cli", "dataset", "--trajectories",
-                               str(trajectories / "*.yaml"), "--out", str(out), "--preset", PRESET, "--workers", "1",
-                               "--address", ray_head, *SCENE_SET], cwd=REPO, env=ENV, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True)
+                               str(trajectories / "*.yaml"), "--out", str(out), "--preset", PRESET,
+                               "--workers", "1", "--address", ray_head, *SCENE_SET],
+                              cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 300
     while not record_path(out, "a").is_file():
         assert driver.poll() is None and time.monotonic() < deadline

@@ -74,7 +74,8 @@ def test_the_motions_move_as_their_kind_says(scene):
     depths = [back_project(scene.probe, scene.box, p).indentation_m for p in poses]
     assert depths[0] == pytest.approx(0, abs=1e-12) and depths[-1] == pytest.approx(0, abs=1e-12)
     assert max(depths) == pytest.approx(drawn["indentation_mm"][1] * 1e-3)
-    assert np.ptp([p.position_m[:2] for p in poses], axis=0).max() < 1e-3  # presses in place (tilted: slides a bit)
+    # in place (a tilted press slides its centre a little along the surface)
+    assert np.ptp([p.position_m[:2] for p in poses], axis=0).max() < 1e-3
 
     tilt, drawn = generate_trajectory(scene, "tilt", d, 1, 0)
     assert drawn["tilt_deg"][1] - drawn["tilt_deg"][0] > 0.1
@@ -116,7 +117,8 @@ def test_poses_are_written_in_the_tracker_frame(tmp_path, scene_path, distributi
 ])
 def test_parameters_that_cannot_work_are_refused_by_name(scene, overrides, message):
     with pytest.raises(GeneratorError, match=None) as error:
-        write_trajectories(scene, "sweep", 1, 0, "/nonexistent/never-written", load_distribution(overrides=overrides))
+        write_trajectories(scene, "sweep", 1, 0, "/nonexistent/never-written",
+                           load_distribution(overrides=overrides))
     assert message in str(error.value)
 
 
@@ -129,12 +131,13 @@ def test_a_freehand_path_that_cannot_stay_on_the_tissue_is_refused(scene):
 def test_cli(tmp_path, scene_path):
     config = tmp_path / "d.yaml"
     config.write_text("path_length_mm: [3, 4]\nframe_rate_Hz: [5, 5]\ntremor: {amplitude_mm: 0.1}\n")
-    run = subprocess.run([sys.executable, "-m", "deformus_ros.cli", "trajectories", "--kind", "press", "--count", "2",
-                          "--seed", "9", "--out", str(tmp_path / "t"), "--config", str(config),
-                          "--param", "speed_mm_s=[2,2]"], capture_output=True, text=True, timeout=120)
+    cli = [sys.executable, "-m", "deformus_ros.cli", "trajectories"]
+    run = subprocess.run([*cli, "--kind", "press", "--count", "2", "--seed", "9", "--out", str(tmp_path / "t"),
+                          "--config", str(config), "--param", "speed_mm_s=[2,2]"],
+                         capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     assert sorted(p.name for p in (tmp_path / "t").iterdir()) == ["press_00000.yaml", "press_00001.yaml"]
     assert "wrote 2 press trajectories" in run.stdout
-    bad = subprocess.run([sys.executable, "-m", "deformus_ros.cli", "trajectories", "--kind", "sweep", "--count", "0",
-                          "--out", str(tmp_path / "u")], capture_output=True, text=True, timeout=120)
+    bad = subprocess.run([*cli, "--kind", "sweep", "--count", "0", "--out", str(tmp_path / "u")],
+                         capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--count: got 0, expected an integer >= 1" in bad.stderr

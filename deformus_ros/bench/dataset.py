@@ -106,8 +106,8 @@ def run(quick: bool) -> tuple[list[dict], list[str]]:
         f"A frame's own stages take {frame_per_frame:.3f} s; the serial loop adds "
         f"{serial_per_frame - frame_per_frame:.3f} s a frame (simulate_sequence's per-trajectory warm-up check, "
         f"the MCAP, the index rows). With one Ray worker it spent {worker_seconds[1]:.3f} s a frame in "
-        f"simulate_trajectory; the engine (dispatch, transfer, atomic writes, idle) adds {overhead * 1e3:.1f} ms a "
-        f"frame = {100 * overhead / frame_per_frame:.1f} % of a frame.",
+        f"simulate_trajectory; the engine (dispatch, transfer, atomic writes, idle) adds {overhead * 1e3:.1f} ms "
+        f"a frame = {100 * overhead / frame_per_frame:.1f} % of a frame.",
         f"CPU load average (1 min) {load_start[0]:.2f} at the start, {load_end[0]:.2f} at the end, on "
         f"{len(os.sched_getaffinity(0))} cores: other processes share them, which lowers the 2-worker speed-up."]
     return rows, notes

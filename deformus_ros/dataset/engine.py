@@ -23,8 +23,8 @@ from dataclasses import dataclass, replace
 from glob import glob
 from pathlib import Path
 
-from .store import (DatasetError, check_output, claim_output, frame_rows, identity, load_done, mcap_path, save_result,
-                    sha256_bytes, write_index, write_manifest)
+from .store import (DatasetError, check_output, claim_output, frame_rows, identity, load_done, mcap_path,
+                    save_result, sha256_bytes, write_index, write_manifest)
 
 CONNECT_TIMEOUT_S = 20.0  # an unreachable --address fails within this (the issue asks for 30 s)
 DEFAULT_MAX_ATTEMPTS = 3  # a trajectory whose worker died this many times is recorded as failed
@@ -316,8 +316,9 @@ class Progress:
             if self._restored:
                 self.frames_this_run += r["poses"]
                 if not self.live:
-                    print(f"dataset: {r['trajectory']} {r['status']}" + (f" ({r['reason']})" if r["reason"] else "")
-                          + f"; {self.line()}", file=self.stream, flush=True)
+                    reason = f" ({r['reason']})" if r["reason"] else ""
+                    print(f"dataset: {r['trajectory']} {r['status']}{reason}; {self.line()}", file=self.stream,
+                          flush=True)
         self._restored = True
         self.render()
 
@@ -348,7 +349,9 @@ def _duration(seconds: float) -> str:
     if not math.isfinite(seconds):
         return "?"
     seconds = int(round(seconds))
-    return f"{seconds // 3600}h{seconds // 60 % 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
+    if seconds >= 3600:
+        return f"{seconds // 3600}h{seconds // 60 % 60:02d}m"
+    return f"{seconds // 60}m{seconds % 60:02d}s"
 
 
 # --------------------------------------------------------------------------------------------- command
@@ -363,8 +366,8 @@ def cmd_dataset(args) -> int:
     except DatasetError as e:
         print(f"deformus dataset: {e}", file=sys.stderr)
         return 2
-    print(f"{len(summary.records)} trajectories in {args.out}: {summary.ran} simulated now ({summary.frames} frames, "
-          f"{summary.workers} workers, {summary.seconds:.1f} s), {summary.skipped} already done; "
+    print(f"{len(summary.records)} trajectories in {args.out}: {summary.ran} simulated now ({summary.frames} "
+          f"frames, {summary.workers} workers, {summary.seconds:.1f} s), {summary.skipped} already done; "
           f"{summary.index_rows} frames in {Path(args.out) / 'index.parquet'}")
     for r in summary.failed:
         print(f"  failed: {r['trajectory']} ({r['source']}): {r['reason']}", file=sys.stderr)

@@ -215,7 +215,8 @@ INDEX_COLUMNS = (
 )
 
 
-def frame_rows(name: str, file: str, frames, stamps_ns: list[int], mcap_bytes: bytes, image_topic: str) -> list[dict]:
+def frame_rows(name: str, file: str, frames, stamps_ns: list[int], mcap_bytes: bytes,
+               image_topic: str) -> list[dict]:
     """One index row per frame: what a training loader needs, with where its image lies in the MCAP."""
     from ..pose import quaternion_from_rotation
     locations = message_locations(mcap_bytes, image_topic)
@@ -237,7 +238,8 @@ def frame_rows(name: str, file: str, frames, stamps_ns: list[int], mcap_bytes: b
             "in_contact": frame.contact_force_n is not None, "indentation_m": float(frame.indentation_m),
             "contact_area_m2": float(frame.contact_area_m2), "max_displacement_m": float(frame.max_displacement_m),
             "file": file, "message_offset": where.record_offset, "pixels_offset": int(pixels),
-            "image_rows": int(bmode.shape[0]), "image_columns": int(bmode.shape[1]), "image_step": int(bmode.shape[1]),
+            "image_rows": int(bmode.shape[0]), "image_columns": int(bmode.shape[1]),
+            "image_step": int(bmode.shape[1]),
             "pixel_size_m": float(frame.x_m[1] - frame.x_m[0]) if len(frame.x_m) > 1 else 0.0,
             "image_x0_m": float(frame.x_m[0]), "image_z0_m": float(frame.z_m[0]),
         })
