@@ -47,7 +47,9 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def ray_head(tmp_path_factory):
-    """`ray start --head --block` on a free port; the workers import this checkout."""
+    """`ray start --head --block` on a free port; the workers import this checkout. The mesh/FEM cache
+    starts empty, so that the first run's two workers build it side by side."""
+    ENV["DEFORMUS_CACHE"] = str(tmp_path_factory.mktemp("cache"))
     port = _free_port()
     log = open(tmp_path_factory.mktemp("ray") / "head.log", "w")
     head = subprocess.Popen([RAY, "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
@@ -131,6 +133,9 @@ def test_the_run_reports_the_failure_and_indexes_the_rest(built):
     assert "poses.1.orientation" in bad["reason"] and "NaN" in bad["reason"] and bad["frames"] == bad["poses"] - 1
     assert not mcap_path(out, "d_broken").exists()
     assert "frames/s" in run.stderr and "ETA" in run.stderr  # the progress line
+    # Two workers built the same cache entries at once: one complete file each, no temporary left behind.
+    cached = sorted(p.name.split("-")[0] for p in Path(ENV["DEFORMUS_CACHE"]).iterdir())
+    assert cached == ["fem", "mesh"]
 
 
 @pytest.mark.parametrize("name", ["a_sweep", "c_badpose"])

@@ -17,7 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from ..dataset.engine import Progress, plan, run_dataset, simulate_trajectory, warm_up
+from ..dataset.engine import Progress, plan, run_dataset
+from ..dataset.worker import simulate_trajectory, warm_up
 from ..paths import default_scene_path
 from ..scene import load_scene
 from ..trajectory_generator import load_distribution, write_trajectories
@@ -104,7 +105,7 @@ def run(quick: bool) -> tuple[list[dict], list[str]]:
         f"{' (coarse mesh)' if quick else ''}; one local Ray instance with 2 CPUs, one CPU (and kernel thread) "
         "per worker. Steady state: from every worker's first finished trajectory to the last.",
         f"A frame's own stages take {frame_per_frame:.3f} s; the serial loop adds "
-        f"{serial_per_frame - frame_per_frame:.3f} s a frame (simulate_sequence's per-trajectory warm-up check, "
+        f"{serial_per_frame - frame_per_frame:.3f} s a frame (the fresh simulator, "
         f"the MCAP, the index rows). With one Ray worker it spent {worker_seconds[1]:.3f} s a frame in "
         f"simulate_trajectory; the engine (dispatch, transfer, atomic writes, idle) adds {overhead * 1e3:.1f} ms "
         f"a frame = {100 * overhead / frame_per_frame:.1f} % of a frame.",

@@ -15,7 +15,6 @@ import math
 import os
 import socket
 import sys
-import tempfile
 import threading
 import time
 from collections import deque
@@ -23,83 +22,12 @@ from dataclasses import dataclass, replace
 from glob import glob
 from pathlib import Path
 
-from .store import (DatasetError, check_output, claim_output, frame_rows, identity, load_done, mcap_path,
+from .store import (DatasetError, Job, check_output, claim_output, failed_record, identity, load_done,
                     save_result, sha256_bytes, write_index, write_manifest)
 
 CONNECT_TIMEOUT_S = 20.0  # an unreachable --address fails within this (the issue asks for 30 s)
 DEFAULT_MAX_ATTEMPTS = 3  # a trajectory whose worker died this many times is recorded as failed
 _THREAD_VARIABLES = ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-
-
-@dataclass(frozen=True)
-class Job:
-    name: str
-    source: str
-    source_sha256: str
-    poses: tuple  # StampedPose, read by the driver
-    attempts: int = 0
-
-
-# --------------------------------------------------------------------------------------------- one trajectory
-def warm_up(scene, preset: str) -> dict[str, float]:
-    """Everything a process builds once: the kernels' JIT, the FEM precompute (memory-cached per process,
-    disk-cached per machine) and, unless the scene is rigid, one throwaway frame in contact that compiles
-    the contact and deformation kernels. Returns the seconds each took."""
-    from ..pipeline import Simulator
-    from ..pose import tilted_pose_mm
-    simulator = Simulator(scene, preset)
-    seconds = simulator.prepare()
-    if scene.effects["deformation"] != "off":
-        start = time.perf_counter()
-        simulator.simulate(tilted_pose_mm([0, 0, -1]))
-        seconds["jit_contact_frame"] = time.perf_counter() - start
-    return seconds
-
-
-def simulate_trajectory(scene, preset: str, job: Job, work_dir: Path) -> tuple[dict, bytes]:
-    """One trajectory through `simulate_sequence`, as `deformus simulate` runs it: a fresh Simulator (the
-    heavy parts come from this process's caches), so nothing of one trajectory (last contact, friction
-    history) carries into the next. Returns its record and the MCAP's bytes."""
-    from ..pipeline import Simulator
-    from ..sequence import IMAGE_TOPIC, simulate_sequence
-    start = time.perf_counter()
-    out = work_dir / f"{job.name}.mcap"
-    try:
-        result = simulate_sequence(scene, list(job.poses), out, preset=preset, simulator=Simulator(scene, preset))
-        data = out.read_bytes()
-    finally:
-        out.unlink(missing_ok=True)
-    file = mcap_path(Path(""), job.name).as_posix()
-    rows = frame_rows(job.name, file, result.frames, result.stamps_ns, data, IMAGE_TOPIC)
-    record = {"trajectory": job.name, "source": job.source, "source_sha256": job.source_sha256,
-              "status": "partial" if result.rejected else "ok", "reason": "; ".join(result.rejected),
-              "file": file, "sha256": sha256_bytes(data), "bytes": len(data), "poses": len(job.poses),
-              "frames": len(result.frames), "rejected": result.rejected, "attempts": job.attempts + 1,
-              "worker": f"{socket.gethostname()}:{os.getpid()}", "seconds": time.perf_counter() - start,
-              "frame_seconds": sum(f.total_seconds for f in result.frames), "rows": rows}
-    return record, data
-
-
-def failed_record(job: Job, reason: str, attempts: int, worker: str = "") -> dict:
-    return {"trajectory": job.name, "source": job.source, "source_sha256": job.source_sha256, "status": "failed",
-            "reason": reason, "file": None, "sha256": None, "poses": len(job.poses), "frames": 0, "rejected": [],
-            "attempts": attempts, "worker": worker, "rows": []}
-
-
-class TrajectoryWorker:
-    """A warm worker (a Ray actor): one scene and preset, many trajectories."""
-
-    def __init__(self, scene, preset: str):
-        self.scene, self.preset = scene, preset
-        self.where = f"{socket.gethostname()}:{os.getpid()}"
-        self.warm_up_seconds = warm_up(scene, preset)
-        self.work_dir = Path(tempfile.mkdtemp(prefix="deformus-dataset-"))
-
-    def simulate(self, job: Job) -> tuple[dict, bytes | None]:
-        try:
-            return simulate_trajectory(self.scene, self.preset, job, self.work_dir)
-        except Exception as e:  # isolated: this trajectory fails with its reason, the worker goes on
-            return failed_record(job, f"{type(e).__name__}: {e}", job.attempts + 1, self.where), None
 
 
 # --------------------------------------------------------------------------------------------- planning
@@ -260,6 +188,8 @@ def run_dataset(scene, preset: str, trajectories: str, out: str | Path, *, worke
 def _schedule(ray, scene, preset, jobs, root, records, count, threads, max_attempts, bar, summary) -> None:
     """One trajectory in flight per worker; a dead worker is replaced and its trajectory queued again."""
     from ray.exceptions import RayActorError
+
+    from .worker import TrajectoryWorker
     # Kernel threads = the worker's CPUs, so that workers side by side do not oversubscribe a node.
     runtime_env = {"env_vars": {name: str(threads) for name in _THREAD_VARIABLES}}
     actor_class = ray.remote(num_cpus=threads, max_restarts=0, runtime_env=runtime_env)(TrajectoryWorker)
@@ -280,7 +210,8 @@ def _schedule(ray, scene, preset, jobs, root, records, count, threads, max_attem
                 record, data = ray.get(ref)
             except RayActorError as e:
                 attempts = job.attempts + 1
-                reason = f"worker died ({type(e).__name__}) on attempt {attempts} of {max_attempts}"
+                cause = str(e).strip().splitlines()[0][:300] if str(e).strip() else type(e).__name__
+                reason = f"worker died on attempt {attempts} of {max_attempts} ({cause})"
                 ray.kill(slot.actor, no_restart=True)
                 slot.actor = actor_class.remote(scene_ref, preset)
                 if attempts < max_attempts:

@@ -114,6 +114,21 @@ def write_manifest(root: Path, ident: dict, records: dict[str, dict], run: dict)
 
 
 # --------------------------------------------------------------------------------------------- records
+@dataclass(frozen=True)
+class Job:
+    name: str
+    source: str
+    source_sha256: str
+    poses: tuple  # StampedPose, read by the driver
+    attempts: int = 0
+
+
+def failed_record(job: Job, reason: str, attempts: int, worker: str = "") -> dict:
+    return {"trajectory": job.name, "source": job.source, "source_sha256": job.source_sha256, "status": "failed",
+            "reason": reason, "file": None, "sha256": None, "poses": len(job.poses), "frames": 0, "rejected": [],
+            "attempts": attempts, "worker": worker, "rows": []}
+
+
 def load_done(root: Path, name: str, source_sha256: str) -> dict | None:
     """The trajectory's record if it finished (ok or partial) from this very input and its MCAP is intact."""
     path = record_path(root, name)
