@@ -63,7 +63,7 @@ def run(quick: bool) -> tuple[list[dict], list[str]]:
         warm_up(scene, preset)
         warm_s = time.perf_counter() - start
         jobs, _, _ = plan(sorted((tmp / "in").glob("*.yaml")), tmp / "serial")
-        serial_frames = serial_wall = frame_s = 0.0
+        serial_frames = serial_wall = serial_cpu = frame_s = 0.0
         threads = numba.get_num_threads()
         numba.set_num_threads(1)
         try:
@@ -72,17 +72,19 @@ def run(quick: bool) -> tuple[list[dict], list[str]]:
                 record, _ = simulate_trajectory(scene, preset, job, tmp)
                 serial_wall += time.perf_counter() - start
                 serial_frames += record["frames"]
+                serial_cpu += record["cpu_seconds"]
                 frame_s += record["frame_seconds"]
         finally:
             numba.set_num_threads(threads)
         serial_per_frame, frame_per_frame = serial_wall / serial_frames, frame_s / serial_frames
         rows.append({"configuration": "serial, one warm process (no Ray)", "workers": 1,
                      "frames/s": round(1 / serial_per_frame, 3), "s/frame": round(serial_per_frame, 4),
-                     "simulate s/frame": round(serial_per_frame, 4), "speed-up vs 1 worker": "",
+                     "simulate s/frame": round(serial_per_frame, 4),
+                     "simulate CPU s/frame": round(serial_cpu / serial_frames, 4), "speed-up vs 1 worker": "",
                      "start-up + warm-up s": round(warm_s, 1)})
         ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
         try:
-            rates, worker_seconds = {}, {}
+            rates, worker_seconds, worker_cpu = {}, {}, {}
             for workers in (1, 2):
                 bar = _CompletionTimes(trajectories, trajectories * frames)
                 started = time.perf_counter()
@@ -90,10 +92,13 @@ def run(quick: bool) -> tuple[list[dict], list[str]]:
                 run_dataset(scene, preset, pattern, out, workers=workers, progress=bar)
                 rates[workers], warm_point = _steady(bar.completions, workers)
                 records = [json.loads(p.read_text()) for p in (out / "records").glob("*.json")]
-                worker_seconds[workers] = sum(r["seconds"] for r in records) / sum(r["frames"] for r in records)
+                frames_done = sum(r["frames"] for r in records)
+                worker_seconds[workers] = sum(r["seconds"] for r in records) / frames_done
+                worker_cpu[workers] = sum(r["cpu_seconds"] for r in records) / frames_done
                 rows.append({"configuration": f"Ray, {workers} worker{'s' * (workers > 1)}", "workers": workers,
                              "frames/s": round(rates[workers], 3), "s/frame": round(1 / rates[workers], 4),
                              "simulate s/frame": round(worker_seconds[workers], 4),
+                             "simulate CPU s/frame": round(worker_cpu[workers], 4),
                              "speed-up vs 1 worker": round(rates[workers] / rates[1], 2),
                              "start-up + warm-up s": round(warm_point - started, 1)})
         finally:
@@ -110,5 +115,7 @@ def run(quick: bool) -> tuple[list[dict], list[str]]:
         f"simulate_trajectory; the engine (dispatch, transfer, atomic writes, idle) adds {overhead * 1e3:.1f} ms "
         f"a frame = {100 * overhead / frame_per_frame:.1f} % of a frame.",
         f"CPU load average (1 min) {load_start[0]:.2f} at the start, {load_end[0]:.2f} at the end, on "
-        f"{len(os.sched_getaffinity(0))} cores: other processes share them, which lowers the 2-worker speed-up."]
+        f"{len(os.sched_getaffinity(0))} cores: other processes share them, which lowers the 2-worker speed-up. "
+        "CPU s/frame (the worker process's CPU time) is what the load disturbs least: a cluster's frames per "
+        "second are about its cores / that."]
     return rows, notes

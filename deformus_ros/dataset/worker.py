@@ -44,7 +44,7 @@ def simulate_trajectory(scene, preset: str, job: Job, work_dir: Path) -> tuple[d
     """One trajectory as `deformus simulate` runs it, on a fresh simulator (its heavy parts come from this
     process's caches), so nothing of one trajectory (last contact, friction history) carries into the next.
     Call `warm_up` once in the process first. Returns the trajectory's record and its MCAP's bytes."""
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     out = work_dir / f"{job.name}.mcap"
     try:
         result = simulate_sequence(scene, list(job.poses), out, preset=preset,
@@ -59,6 +59,7 @@ def simulate_trajectory(scene, preset: str, job: Job, work_dir: Path) -> tuple[d
               "file": file, "sha256": sha256_bytes(data), "bytes": len(data), "poses": len(job.poses),
               "frames": len(result.frames), "rejected": result.rejected, "attempts": job.attempts + 1,
               "worker": f"{socket.gethostname()}:{os.getpid()}", "seconds": time.perf_counter() - start,
+              "cpu_seconds": time.process_time() - cpu_start,
               "frame_seconds": sum(f.total_seconds for f in result.frames), "rows": rows}
     return record, data
 
