@@ -28,7 +28,9 @@ from deformus_ros.trajectory_generator import load_distribution, write_trajector
 REPO = Path(__file__).resolve().parent.parent
 SCENE_SET = ["--set", "mesh.level=coarse", "--set", "acquisition.plane_waves=3"]
 PRESET = "preview"
-TIMING_KEYS = ("stage_s.", "total_s")  # diagnostics values that are wall-clock times, different every run
+# Diagnostics values that say how long a stage took, and which stages ran: a warm worker has cached what a
+# fresh `deformus simulate` process still builds or loads (the mechanics, a contact tile).
+RUN_DEPENDENT_KEYS = ("stage_s.", "total_s", "stages")
 # A private head on the loopback interface: no token authentication between these processes.
 ENV = {**os.environ, "RAY_AUTH_MODE": "disabled", "PYTHONPATH": str(REPO)}
 RAY = str(Path(sys.executable).parent / "ray")
@@ -116,9 +118,16 @@ def _fields(msg):
     return bytes(msg) if not isinstance(msg, (int, str, bool)) else msg
 
 
-def _without_timings(diagnostics):
-    return [(s.name, s.level, s.message,
-             [(kv.key, kv.value) for kv in s.values if not kv.key.startswith(TIMING_KEYS)])
+PREPARATION_STAGES = {"fem_precompute", "contact_prepare"}  # build or load a cache entry
+
+
+def _without_run_dependent(diagnostics):
+    def stages(status):
+        listed = {kv.key: kv.value for kv in status.values}.get("stages", "")
+        return [s for s in listed.split(",") if s not in PREPARATION_STAGES]
+
+    return [(s.name, s.level, s.message, stages(s),
+             [(kv.key, kv.value) for kv in s.values if not kv.key.startswith(RUN_DEPENDENT_KEYS)])
             for s in diagnostics.status]
 
 
@@ -151,7 +160,7 @@ def test_each_mcap_is_what_a_serial_simulate_writes(built, name, tmp_path):
     for (topic, stamp, msg), (serial_topic, serial_stamp, serial_msg) in zip(mine, serial_messages):
         assert (topic, stamp) == (serial_topic, serial_stamp)
         if topic == "/diagnostics":
-            assert _without_timings(msg) == _without_timings(serial_msg)
+            assert _without_run_dependent(msg) == _without_run_dependent(serial_msg)
         else:
             assert _fields(msg) == _fields(serial_msg)  # poses and images: every field, every pixel
     for record in ("scene", "software"):
@@ -209,6 +218,7 @@ def test_the_loader_yields_image_pose_force_without_torch(built):
     assert 0 < len(only) < len(frames) and {only.row(i)["trajectory"] for i in range(len(only))} == {"b_press"}
     with pytest.raises(DatasetError, match="'zzz' is not in"):
         UltrasoundFrames(out, trajectories=["zzz"])
+    assert "torch" not in sys.modules  # duck-typed: nothing above needed it
 
 
 def test_resume_skips_finished_work_and_redoes_a_damaged_file(built, ray_head, tmp_path):
