@@ -143,8 +143,8 @@ def test_the_run_reports_the_failure_and_indexes_the_rest(built):
     assert not mcap_path(out, "d_broken").exists()
     assert "frames/s" in run.stderr and "ETA" in run.stderr  # the progress line
     # Two workers built the same cache entries at once: one complete file each, no temporary left behind.
-    cached = sorted(p.name.split("-")[0] for p in Path(ENV["DEFORMUS_CACHE"]).iterdir())
-    assert cached == ["fem", "mesh"]
+    cached = [p.name.split("-")[0] for p in Path(ENV["DEFORMUS_CACHE"]).iterdir()]
+    assert cached.count("fem") == 1 and cached.count("mesh") == 1 and not any(n.startswith("tmp") for n in cached)
 
 
 @pytest.mark.parametrize("name", ["a_sweep", "c_badpose"])
