@@ -4,10 +4,9 @@ The same equal-length sweeps are simulated three ways: serially in this process 
 (`simulate_trajectory`, what a worker runs, without Ray), then by `run_dataset` with one and with two
 workers, alternately over rounds, on one local Ray instance. Throughput is taken in the steady state: from
 the moment every worker has finished its first trajectory (start-up and warm-up are reported apart) to the
-last. Engine overhead
-per frame = one Ray worker's steady wall time per frame - the time the worker itself spent in
-`simulate_trajectory` per frame (the same run, so the other processes' load cancels out as far as it can).
-The serial loop runs with one kernel thread, like a worker.
+last. Engine overhead per frame = one Ray worker's steady wall time per frame - the time the worker itself
+spent in `simulate_trajectory` per frame (the same run, so the other processes' load cancels out as far as
+it can). The serial loop runs with one kernel thread, like a worker.
 """
 from __future__ import annotations
 
