@@ -197,6 +197,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--gif", type=Path, default=None)
     p.set_defaults(run=cmd_simulate)
 
+    from .dataset.engine import add_dataset_parser
+    from .trajectory_generator import add_trajectories_parser
+    add_trajectories_parser(sub, _scene_arguments)
+    add_dataset_parser(sub, _scene_arguments)
+
     p = sub.add_parser("demo", help="the paper's sec. 3.2 tilted indentation sequence: MCAP, PNGs, GIF")
     _scene_arguments(p)
     p.add_argument("--out", type=Path, default=Path("out/demo"))
@@ -208,11 +213,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="small sizes (minutes), as run in the test suite")
     p.add_argument("--out", type=Path, default=Path("bench/results"))
     p.set_defaults(run=cmd_bench)
-
-    from .dataset.engine import add_dataset_parser
-    from .trajectory_generator import add_trajectories_parser
-    add_trajectories_parser(sub, _scene_arguments)
-    add_dataset_parser(sub, _scene_arguments)
 
     for name, target in (("node", "main"), ("replay", "replay_main")):
         p = sub.add_parser(name, help=f"the ROS 2 {'simulator node' if name == 'node' else 'pose replay'}",
