@@ -31,6 +31,7 @@ PRESET = "preview"
 # Diagnostics values that say how long a stage took, and which stages ran: a warm worker has cached what a
 # fresh `deformus simulate` process still builds or loads (the mechanics, a contact tile).
 RUN_DEPENDENT_KEYS = ("stage_s.", "total_s", "stages")
+RUN_DEPENDENT_METADATA = {"started_unix_ns"}
 # A private head on the loopback interface: no token authentication between these processes.
 ENV = {**os.environ, "RAY_AUTH_MODE": "disabled", "PYTHONPATH": str(REPO)}
 RAY = str(Path(sys.executable).parent / "ray")
@@ -153,7 +154,8 @@ def test_each_mcap_is_what_a_serial_simulate_writes(built, name, tmp_path):
     serial = tmp_path / f"{name}.mcap"
     run = _cli("simulate", "--trajectory", trajectories / f"{name}.yaml", "--out", serial, "--preset", PRESET,
                *SCENE_SET)
-    assert run.returncode == 0, run.stderr
+    # simulate reports refused poses on stderr (and may exit 2 for them); it writes every other frame
+    assert run.returncode in ((0, 2) if name == "c_badpose" else (0,)), run.stderr
     ours, mine = _messages(mcap_path(out, name))
     theirs, serial_messages = _messages(serial)
     assert len(mine) == len(serial_messages) and any(t == "/us/bmode" for t, _, _ in mine)
@@ -163,8 +165,10 @@ def test_each_mcap_is_what_a_serial_simulate_writes(built, name, tmp_path):
             assert _without_run_dependent(msg) == _without_run_dependent(serial_msg)
         else:
             assert _fields(msg) == _fields(serial_msg)  # poses and images: every field, every pixel
-    for record in ("scene", "software"):
-        assert ours.metadata[record] == theirs.metadata[record]
+    assert ours.metadata.keys() == theirs.metadata.keys()
+    for record in ours.metadata:  # scene, software, ...: all alike but the wall-clock start of the recording
+        assert ({k: v for k, v in ours.metadata[record].items() if k not in RUN_DEPENDENT_METADATA}
+                == {k: v for k, v in theirs.metadata[record].items() if k not in RUN_DEPENDENT_METADATA})
 
 
 def test_the_index_has_a_row_per_frame_pointing_at_its_image(built):
