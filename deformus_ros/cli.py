@@ -1,4 +1,4 @@
-"""The `deformus` command: check-scene, frame, simulate, demo, bench, node, replay.
+"""The `deformus` command: check-scene, frame, simulate, demo, bench, node, replay, trajectories, dataset.
 
 Exit status: 0 on success; 2 on invalid input (scene, pose, trajectory, recording), with the error on
 stderr - for `simulate` and `demo` also when any pose was refused (the others are still simulated and
@@ -245,6 +245,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--png-dir", type=Path, default=None)
     p.add_argument("--gif", type=Path, default=None)
     p.set_defaults(run=cmd_simulate)
+
+    from .dataset.engine import add_dataset_parser
+    from .trajectory_generator import add_trajectories_parser
+    add_trajectories_parser(sub, _scene_arguments)
+    add_dataset_parser(sub, _scene_arguments)
 
     p = sub.add_parser("demo", help="the paper's sec. 3.2 tilted indentation sequence: MCAP, PNGs, GIF")
     _scene_arguments(p)
