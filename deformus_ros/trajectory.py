@@ -3,9 +3,9 @@
 YAML: `poses: [{stamp_s, position_mm: [x, y, z], orientation_wxyz: [w, x, y, z]}, ...]` (optional
 top-level `frame_id`, and `generator`: how it was made, ignored by readers). CSV: a header
 `stamp_s,x_mm,y_mm,z_mm,qw,qx,qy,qz`, one pose a row. MCAP:
-`geometry_msgs/PoseStamped` on `/probe/pose`. Poses are in the tracker frame; `to_phantom` applies the scene's
-tracker -> phantom transform. A pose that fails validation is kept as an error, not dropped silently: the
-simulation reports it and goes on with the next.
+`geometry_msgs/PoseStamped` on `/probe/pose`. Poses are in the tracker frame unless their frame_id is the
+phantom's; `acceptance.PoseAcceptance` applies the scene's tracker -> phantom transform. A pose that fails
+validation is kept as an error, not dropped silently: the simulation reports it and goes on with the next.
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .pose import Pose, apply_transform, pose_from_values, quaternion_from_rotation, tilted_pose_mm
+from .pose import Pose, pose_from_values, quaternion_from_rotation, tilted_pose_mm
 from .scene import Scene
 
 CSV_COLUMNS = ("stamp_s", "x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz")
@@ -37,11 +37,6 @@ class StampedPose:
 
     def to_pose(self) -> Pose:
         return pose_from_values(self.position_m, self.orientation_wxyz, self.source)
-
-
-def to_phantom(scene: Scene, pose: Pose) -> Pose:
-    transform = scene.tracker_to_phantom
-    return apply_transform(transform.translation_m, transform.rotation_wxyz, pose)
 
 
 def read_trajectory(path: str | Path) -> list[StampedPose]:
