@@ -7,7 +7,8 @@ import pytest
 
 from deformus_ros.backprojection import back_project
 from deformus_ros.scene import load_scene
-from deformus_ros.trajectory import read_trajectory, to_phantom
+from deformus_ros.acceptance import PoseAcceptance
+from deformus_ros.trajectory import read_trajectory
 from deformus_ros.trajectory_generator import (KINDS, GeneratorError, generate_trajectory, load_distribution,
                                                write_trajectories)
 
@@ -17,8 +18,14 @@ def distribution():
     return load_distribution()
 
 
+def _in_phantom(scene, stamped):
+    """A trajectory pose as the simulator receives it (the one acceptance rule: frames, transform, sanity)."""
+    return PoseAcceptance(scene).accept(stamped.stamp_ns, stamped.frame_id, stamped.position_m,
+                                        stamped.orientation_wxyz)
+
+
 def _phantom_poses(scene, stamped):
-    return [to_phantom(scene, p.to_pose()) for p in stamped]
+    return [_in_phantom(scene, p) for p in stamped]
 
 
 def _face_corners_xy(scene, pose):
@@ -101,7 +108,7 @@ def test_poses_are_written_in_the_tracker_frame(tmp_path, scene_path, distributi
     expected, _ = generate_trajectory(load_scene(scene_path), "sweep", distribution, 3, 0)
     for written, phantom in zip(read_trajectory(path), expected):
         assert written.position_m != phantom.position_m
-        np.testing.assert_allclose(to_phantom(moved, written.to_pose()).position_m, phantom.position_m, atol=1e-11)
+        np.testing.assert_allclose(_in_phantom(moved, written).position_m, phantom.position_m, atol=1e-11)
 
 
 @pytest.mark.parametrize("overrides, message", [
