@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .markers import PROBE_RGBA, WALL_RGBA, LUMEN_RGBA, vessel_rings
+from .markers import LUMEN_RGBA, PROBE_RGBA, WALL_RGBA, deformed_vessel_rings, probe_body_centre
 from .pose import quaternion_from_rotation
 from .recording import probe_wrench
 
@@ -65,26 +65,18 @@ class LiveView:
         from foxglove.messages import (Color, CubePrimitive, LinePrimitive, LinePrimitiveLineType, Point3, Pose,
                                        Quaternion, SceneEntity, SceneUpdate, Vector3)
         pose, probe = frame.pose, scene.probe
-        centre = pose.position_m - pose.beam_direction * probe.body_height_m / 2  # body rises against the beam
+        centre = probe_body_centre(scene, frame)
         w, x, y, z = (float(v) for v in quaternion_from_rotation(pose.rotation))
         body = CubePrimitive(pose=Pose(position=Vector3(x=float(centre[0]), y=float(centre[1]), z=float(centre[2])),
                                        orientation=Quaternion(x=x, y=y, z=z, w=w)),
                              size=Vector3(x=probe.face_length_m, y=probe.face_width_m, z=probe.body_height_m),
                              color=Color(**dict(zip("rgba", PROBE_RGBA))))
         identity = Pose(position=Vector3(x=0.0, y=0.0, z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
-        lines = []
-        displacement_at = getattr(frame, "displacement_at", None)
-        for inc in scene.inclusions:
-            if inc.kind not in ("cylinder", "hollow_cylinder"):
-                continue
-            for j, radius in enumerate([inc.outer_radius_m] + ([inc.inner_radius_m] if inc.inner_radius_m else [])):
-                points = vessel_rings(scene, inc, radius, pose.position_m)
-                if displacement_at is not None:
-                    points = points + np.asarray(displacement_at(points), dtype=float)
-                lines.append(LinePrimitive(type=LinePrimitiveLineType.LineList, pose=identity, thickness=2e-4,
-                                           scale_invariant=False,
-                                           points=[Point3(x=float(a), y=float(b), z=float(c)) for a, b, c in points],
-                                           color=Color(**dict(zip("rgba", WALL_RGBA if j == 0 else LUMEN_RGBA)))))
+        lines = [LinePrimitive(type=LinePrimitiveLineType.LineList, pose=identity, thickness=2e-4,
+                               scale_invariant=False,
+                               points=[Point3(x=float(a), y=float(b), z=float(c)) for a, b, c in points],
+                               color=Color(**dict(zip("rgba", WALL_RGBA if j == 0 else LUMEN_RGBA))))
+                 for _, j, points in deformed_vessel_rings(scene, frame)]
         entity = SceneEntity(timestamp=t, frame_id=self.phantom_frame, id="deformus", cubes=[body], lines=lines)
         return SceneUpdate(entities=[entity])
 
