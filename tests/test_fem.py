@@ -202,7 +202,7 @@ def test_tiles_do_not_show_in_the_solution(coarse_phantom):
     wider, _ = condensation.contact_tile(mechanics, lower, upper)
     assert wider.index != result.tile.index and len(wider.points) > len(result.tile.points)
     timings = {}
-    other = contact._solve_on_tile(mechanics, wider, contact.ProbeIndenter(scene.probe, pose),
+    other, _ = contact._solve_on_tile(mechanics, wider, contact.ProbeIndenter(scene.probe, pose),
                                    bp.rigid_displacement(bp.contact_point_m[None])[0], bp.indentation_m,
                                    scene.friction, timings)
     assert other.converged and result.converged

@@ -46,6 +46,7 @@ class ContactTile:
     upper_m: np.ndarray  # (2,)
     points: np.ndarray  # (B,) finite-element points: the top-surface points inside the region
     points_m: np.ndarray  # (B, 3)
+    outside: np.ndarray  # (T,) bool over the mechanics' top points: not in the tile
     compliance: np.ndarray  # (3B, 3B) displacement of the tile's DOFs per unit nodal force on them
     nodal_area_m2: np.ndarray  # (B,) top-surface area each point carries
     load_area_m2: np.ndarray  # (B,) nodal force per unit uniform traction
@@ -108,6 +109,7 @@ def _load_or_build(mechanics: Mechanics, index) -> ContactTile:
             np.save(tmp, compliance)
             os.replace(tmp, path)  # atomic: a parallel reader never sees half a file
     return ContactTile(index=index, lower_m=lower, upper_m=upper, points=points, points_m=mechanics.points_m[points],
+                       outside=~inside,
                        compliance=compliance, nodal_area_m2=mechanics.top_nodal_area_m2[rows],
                        load_area_m2=mechanics.top_load_area_m2[rows], seconds=time.perf_counter() - start,
                        loaded_from_cache=loaded)

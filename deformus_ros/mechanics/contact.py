@@ -198,10 +198,9 @@ def solve_indenter(mechanics: Mechanics, indenter, translation_m: np.ndarray, in
         tile, prepared = contact_tile(mechanics, lower, upper)
         if prepared:
             timings["contact_prepare"] = timings.get("contact_prepare", 0.0) + time.perf_counter() - start
-        result = _solve_on_tile(mechanics, tile, indenter, translation_m, indentation_m, friction, timings)
-        deformed = top + result.point_displacement_m[mechanics.top_points]
-        outside = ~np.isin(mechanics.top_points, tile.points)
-        penetrating = outside & (indenter.signed_distance(deformed) < -PENETRATION_TOLERANCE_M)
+        result, top_gap = _solve_on_tile(mechanics, tile, indenter, translation_m, indentation_m, friction,
+                                         timings)
+        penetrating = tile.outside & (top_gap < -PENETRATION_TOLERANCE_M)
         if not penetrating.any():
             return result
         # The tile was too small for this contact: cover the nodes that went through too.
@@ -211,7 +210,8 @@ def solve_indenter(mechanics: Mechanics, indenter, translation_m: np.ndarray, in
 
 
 def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, translation_m, indentation_m,
-                   friction, timings) -> ContactResult:
+                   friction, timings) -> tuple[ContactResult, np.ndarray]:
+    """The solve on one tile, and the signed distance of every deformed top-surface point to the probe."""
     start = time.perf_counter()
     x = tile.points_m
     overlap, normal = indenter.project(x)
@@ -255,7 +255,7 @@ def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, translatio
         stage_seconds=timings, tile=tile, nodal_forces_n=state.forces, contact_pressure_pa=pressure,
         active=state.active.copy(), stick=state.stick.copy(), contact_normals=state.normal,
         surface_displacement_m=state.displacement,
-        surface_points_m=x, point_displacement_m=field)
+        surface_points_m=x, point_displacement_m=field), gap
 
 
 def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction_setup) -> tuple[int, bool]:
