@@ -147,9 +147,11 @@ class Acquisition:
 
 @dataclass(frozen=True)
 class Friction:
-    """Adams adhesion friction: tangential traction tau = tau0 + alpha * p."""
+    """Adams adhesion friction: tangential traction tau = tau0 + alpha * p, with memory of where the skin
+    stuck to the probe; a pose jump beyond `history_reset_m` between frames forgets it."""
     tau0_pa: float
     alpha: float
+    history_reset_m: float = 5e-3
 
     @property
     def frictionless(self) -> bool:
@@ -460,7 +462,8 @@ def scene_from_dict(raw: dict, source: str = "<dict>") -> Scene:
 
     fr = _Reader(top.get("friction", "section", {}), "friction", source)
     friction = Friction(fr.get("tau0_kPa", "float", 0.0, lambda v: v >= 0, ">= 0 kPa") * KPA,
-                        fr.get("alpha", "float", 0.0, lambda v: v >= 0, ">= 0 (dimensionless)"))
+                        fr.get("alpha", "float", 0.0, lambda v: v >= 0, ">= 0 (dimensionless)"),
+                        fr.get("history_reset_mm", "float", 5.0, _positive, "> 0 mm") * MM)
     fr.done()
 
     sc = _Reader(top.get("scatterers", "section", {}), "scatterers", source)
