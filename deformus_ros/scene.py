@@ -22,6 +22,7 @@ import yaml
 MM = 1e-3
 KPA = 1e3
 MHZ = 1e6
+MECHANICS_MODELS = ("auto", "linear", "neo_hookean")
 EFFECT_NAMES = ("deformation", "friction", "fov_expansion", "elevation", "attenuation", "compounding")
 EFFECT_VALUES = ("auto", "on", "off")
 PRESETS = ("reference", "fast", "preview")
@@ -171,6 +172,14 @@ class MeshSettings:
 
 
 @dataclass(frozen=True)
+class MechanicsModel:
+    """Which constitutive model the contact is solved with: `linear` (small strain), `neo_hookean` (large
+    strain), or `auto`: linear while the largest strain of a frame stays below `linear_strain_limit`."""
+    model: str = "auto"
+    linear_strain_limit: float = 0.2  # dimensionless (0.2 = 20 % strain)
+
+
+@dataclass(frozen=True)
 class Coupling:
     """How the probe couples sound into the tissue: an element sends and receives only where the tissue
     surface lies within the gel layer's thickness of the face (0: only where they touch)."""
@@ -200,6 +209,7 @@ class Scene:
     effects: dict = field(hash=False)  # effect name -> auto | on | off
     tracker_to_phantom: Transform = Transform()
     coupling: Coupling = Coupling()
+    mechanics: MechanicsModel = MechanicsModel()
     seed: int = 0
     resolved: str = field(default="", repr=False)  # canonical JSON of the resolved scene (for hashing)
 
@@ -343,9 +353,8 @@ def apply_override(raw: dict, item: str, source: str = "<override>") -> None:
                 raise SceneError(f"{source}: override {key}: {here} is not an index of a list of {len(node)}")
             node = node[int(part)]
         elif isinstance(node, dict):
-            if part not in node:
-                raise SceneError(f"{source}: override {key}: unknown key {here!r}")
-            node = node[part]
+            # A section the file leaves out (all defaults) is created; an unknown one is reported by validation.
+            node = node.setdefault(part, {})
         else:
             raise SceneError(f"{source}: override {key}: {here} is not a section")
     last = parts[-1]
@@ -507,12 +516,19 @@ def scene_from_dict(raw: dict, source: str = "<dict>") -> Scene:
     coupling = Coupling(co.get("gel_thickness_mm", "float", Coupling.gel_thickness_m / MM,
                                lambda v: 0.0 <= v <= 20.0, "a gel layer thickness in [0, 20] mm") * MM)
     co.done()
+
+    mo = _Reader(top.get("mechanics", "section", {}), "mechanics", source)
+    mechanics = MechanicsModel(
+        mo.get("model", "str", MechanicsModel.model, lambda v: v in MECHANICS_MODELS, f"one of {MECHANICS_MODELS}"),
+        mo.get("linear_strain_limit", "float", MechanicsModel.linear_strain_limit, lambda v: 0.0 < v <= 1.0,
+               "a strain in (0, 1]"))
+    mo.done()
     top.done()
 
     return Scene(name=name, source=source, box=box, background=background, materials=materials,
                  inclusions=inclusions, probe=probe, acquisition=acquisition, friction=friction,
                  scatterers=scatterers, mesh=mesh, effects=effects, tracker_to_phantom=tracker, coupling=coupling,
-                 seed=seed,
+                 mechanics=mechanics, seed=seed,
                  resolved=json.dumps(raw, sort_keys=True, default=str))
 
 

@@ -62,8 +62,12 @@ def test_missing_required_key_and_bad_override_syntax(tmp_path, scene_path):
         load_scene(broken)
     with pytest.raises(SceneError, match="expected key.path=value"):
         load_scene(scene_path, ["acquisition.plane_waves"])
-    with pytest.raises(SceneError, match="unknown key 'nonsense'"):
+    with pytest.raises(SceneError, match="nonsense: unknown key"):
         load_scene(scene_path, ["nonsense.value=1"])
+    # A section the file leaves out takes overrides; its values are validated like the file's.
+    assert load_scene(scene_path, ["mechanics.model=linear"]).mechanics.model == "linear"
+    with pytest.raises(SceneError, match=r"mechanics.linear_strain_limit: got 2"):
+        load_scene(scene_path, ["mechanics.linear_strain_limit=2"])
 
 
 def test_overrides_are_applied_and_change_the_hash(scene_path, scene):
