@@ -1,5 +1,9 @@
 """Stages B–D per pose: back-projection -> contact solve -> deformed scatterers -> B-mode.
 
+A Simulator runs a sequence: friction remembers where the skin stuck to the probe from one deformed frame
+to the next (`mechanics/friction.py`), so a frame depends on the poses before it; `forget_contact` starts a
+new sequence. The same pose sequence gives bit-identical frames.
+
 "Simulate only what the scene calls for": each effect in the scene's `effects` is `on`, `off` or `auto`, and
 `auto` is decided from the scene and the pose (see `resolve_effects`). A rigid scene builds no mesh; a probe
 out of contact solves nothing; a frictionless scene does no friction work; an unchanged pose reuses the last
@@ -105,7 +109,12 @@ class Simulator:
         if self.preset not in PRESETS:
             raise SceneError(f"preset: got {self.preset!r}, expected one of {PRESETS}")
         self._mechanics = None
-        self._last_contact = None  # (pose, back-projection, contact result) of the last deformed frame
+        self._last_contact = None  # (pose, friction on, contact result) of the last deformed frame
+        self._contact_history = None  # where the skin sticks to the probe, from the last deformed frame
+
+    def forget_contact(self) -> None:
+        """Start a new sequence: no friction history, no contact solution to reuse."""
+        self._last_contact = self._contact_history = None
 
     # -------------------------------------------------------------------------------------- set-up
     def prepare(self, deformation: bool = True) -> dict[str, float]:
@@ -142,6 +151,7 @@ class Simulator:
             projection = back_project(self.scene.probe, self.scene.box, pose)
         effects = resolve_effects(self.scene, projection.in_contact)
         if not effects.deformation:
+            self._contact_history = None  # contact lost: the skin no longer sticks anywhere
             return Deformation(pose, projection, effects, None, None, 0.0, np.zeros(3), timer.seconds)
         if self._mechanics is None:
             with timer("fem_precompute"):
@@ -220,10 +230,13 @@ class Simulator:
             timer.seconds["contact_reused"] = 0.0
             return last[2]
         contact = contact_mechanics.solve_contact(self._mechanics, self.scene.probe, pose, projection,
-                                                  self.scene.friction if effects.friction else None)
+                                                  self.scene.friction if effects.friction else None,
+                                                  self._contact_history)
         # The solve times its own steps: contact_prepare (a new tile), contact, friction, displacement_field.
         timer.seconds.update(contact.stage_seconds)
-        self._last_contact = (pose, effects.friction, contact)
+        if not contact.problems:  # a refused frame leaves the sequence's state as it was
+            self._last_contact = (pose, effects.friction, contact)
+            self._contact_history = contact.history
         return contact
 
 

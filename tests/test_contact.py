@@ -12,8 +12,9 @@ from deformus_ros.mechanics.fields import displacement_at, displacement_bounds_i
 from deformus_ros.pose import Pose, tilted_pose_mm
 from deformus_ros.scene import Friction, scene_from_dict
 
-# Stated limit for these cases (the solver's own cap is MAX_ACTIVE_SET_ITERATIONS, per stage): re-projection
-# onto the curved fillet converges linearly, about four iterations per decade of PENETRATION_TOLERANCE_M.
+# Stated limit per stage (contact, friction) for these cases (the solver's own cap is MAX_ACTIVE_SET_ITERATIONS,
+# per stage): re-projection onto the curved fillet converges linearly, about four iterations per decade of
+# PENETRATION_TOLERANCE_M, and so do the slip directions.
 ITERATION_LIMIT = 60
 
 
@@ -51,7 +52,7 @@ def solve(scene, mechanics, pose, friction="scene"):
 
 
 def assert_sound(scene, mechanics, bp, result):
-    assert result.converged and 1 <= result.iterations <= ITERATION_LIMIT
+    assert result.converged and 1 <= result.iterations <= ITERATION_LIMIT * len(result.stages)
     assert not result.problems
     u = result.point_displacement_m
     assert np.all(np.isfinite(u))

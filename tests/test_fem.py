@@ -47,6 +47,9 @@ class FlatPunch:
         self.radius, self.depth = radius_m, depth_m
         self.beam = np.array([0.0, 0.0, -1.0])
 
+    def rigid_displacement(self, points):
+        return np.tile([0.0, 0.0, -self.depth], (len(points), 1))
+
     def project(self, points):
         r = np.hypot(points[:, 0], points[:, 1])
         overlap = np.where(r <= self.radius * (1 + 1e-9), points[:, 2] + self.depth, -np.inf)
@@ -99,7 +102,7 @@ def test_uniaxial_compression_is_exact(scene_path, order):
     scene = block_scene(scene_path, 20, 10, poisson, order, level="coarse")
     mechanics = fem.precompute(scene, bottom_support="roller")
     d = 1e-4
-    result = contact.solve_indenter(mechanics, FlatPunch(1.0, d), np.array([0, 0, -d]), d, None)
+    result = contact.solve_indenter(mechanics, punch := FlatPunch(1.0, d), punch.rigid_displacement, d, None)
     assert result.converged and result.active.all() and len(result.active) == len(mechanics.top_points)
     u = result.point_displacement_m
     x = mechanics.points_m
@@ -120,7 +123,7 @@ def test_flat_punch_matches_sneddon(scene_path, poisson):
     radius, d, young = 8e-3, 1e-4, 20e3
     scene = block_scene(scene_path, 1600, 800, poisson, 2)
     mechanics = fem.precompute(scene, embed_circles_m=((0.0, 0.0, radius),), refine_half_extent_m=(9e-3, 9e-3))
-    result = contact.solve_indenter(mechanics, FlatPunch(radius, d), np.array([0, 0, -d]), d, None)
+    result = contact.solve_indenter(mechanics, punch := FlatPunch(radius, d), punch.rigid_displacement, d, None)
     sneddon = 2 * young * radius * d / (1 - poisson ** 2)
     error = result.normal_force_n / sneddon - 1
     print(f"Sneddon nu={poisson}: FEM {result.normal_force_n:.6g} N, exact {sneddon:.6g} N, {error:+.2%}")
@@ -203,8 +206,7 @@ def test_tiles_do_not_show_in_the_solution(coarse_phantom):
     assert wider.index != result.tile.index and len(wider.points) > len(result.tile.points)
     timings = {}
     other, _ = contact._solve_on_tile(mechanics, wider, contact.ProbeIndenter(scene.probe, pose),
-                                   bp.rigid_displacement(bp.contact_point_m[None])[0], bp.indentation_m,
-                                   scene.friction, timings)
+                                      bp.rigid_displacement, bp.indentation_m, scene.friction, None, timings)
     assert other.converged and result.converged
     scale = np.abs(result.point_displacement_m).max()
     assert np.abs(other.point_displacement_m - result.point_displacement_m).max() < 1e-9 * scale

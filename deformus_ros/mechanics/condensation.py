@@ -22,6 +22,7 @@ import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -52,6 +53,12 @@ class ContactTile:
     load_area_m2: np.ndarray  # (B,) nodal force per unit uniform traction
     seconds: float  # to build or load it in this process
     loaded_from_cache: bool
+
+    @cached_property
+    def tangential_stiffness_n_m(self) -> np.ndarray:
+        """(B,) force per unit in-plane displacement of each point on its own: 1 / its x, y compliance."""
+        diagonal = np.diagonal(self.compliance).reshape(-1, 3)
+        return 2.0 / (diagonal[:, 0] + diagonal[:, 1])
 
     def covers(self, lower_m, upper_m) -> bool:
         return bool(np.all(np.asarray(lower_m) >= self.lower_m) and np.all(np.asarray(upper_m) <= self.upper_m))

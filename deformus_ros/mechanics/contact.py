@@ -11,17 +11,17 @@ node pulls:
   The probe is convex, so a node on a tangent plane is outside it. (A plane frozen where the undeformed node
   projects along the beam would push a tilted probe's tissue sideways.) The first active set is the nodes
   the undeformed surface has inside the probe, projected along the beam.
-- Adhesion friction (Adams): tangential traction tau = tau0 + alpha p on every contact node, along the
-  probe's tangential motion. "Tangential" is in the plane of the undeformed top surface: the probe's motion
-  from the reference pose, minus its component along the surface normal z. A node whose tangential
-  displacement along that direction would exceed the probe's sticks to it (u . d = probe's slide) and holds
-  with whatever force that takes, up to tau; asking for more lets it slip again. The perpendicular
-  tangential direction is frictionless. An untilted probe moves only along z, so it has no friction work.
+- Adhesion friction (Adams), a 2-D stick-slip law with memory (`friction.py`): once the normal contact has
+  converged, every contact node starts stuck to its anchor on the probe, held by a force of three unknown
+  components; return mapping lets a node whose tangential holding force exceeds tau0 A + alpha lambda slip
+  with exactly that force, along the direction that pulls it towards its anchor, until the stick and slip
+  sets and the slip directions settle. It runs whenever the scene has friction and the probe touches,
+  straight-down indentation included: the skin under the face is held from spreading.
 
 Every result carries its status -- converged, the deepest penetration of any top-surface node (inside the
 tile or not, from the recovered field), finite, smallest det F -- and `require_sound` turns a failed check
-into a ContactError that says what failed and by how much. Frames depend only on the pose: the tile and the
-starting active set are functions of the pose alone.
+into a ContactError that says what failed and by how much. Frames depend only on the pose and the history:
+the tile and the starting active set are functions of the pose alone.
 """
 from __future__ import annotations
 
@@ -36,6 +36,7 @@ from ..scene import Friction, Probe
 from .assembly import Mechanics
 from .condensation import TILE_MARGIN_M, ContactTile, contact_tile
 from .fields import deformation_gradient_det
+from .friction import ContactHistory, history_after, history_for, stick_targets
 
 # A contact node counts as on the probe's surface within this (0.1 um: a thousandth of a pixel); deeper is
 # penetration, refused in every frame.
@@ -48,6 +49,12 @@ MAX_INDENTATION_FRACTION = 0.25
 # Top-surface nodes up to this far below the probe's lower surface (along the beam) may be drawn into
 # contact as the tissue deforms: the tile must cover them.
 CANDIDATE_GAP_M = 2e-3
+# A slipping node's friction direction has settled when it turns by less than this (radians) in an
+# iteration: the friction force is then right to 1e-4 of itself, far below the mesh's error of a few per cent.
+SLIP_DIRECTION_TOLERANCE = 1e-4
+# A node that sticks again after slipping more often than this in one friction stage is cycling between the
+# two states: it is carried without friction (see _return_mapping).
+MAX_STICK_SLIP_SWITCHES = 3
 # A tile too small for the contact (nodes outside it penetrate) is replaced by one covering them too.
 MAX_TILE_ATTEMPTS = 3
 
@@ -79,6 +86,7 @@ class ContactResult:
     surface_displacement_m: np.ndarray  # (B, 3) of the tile's points
     surface_points_m: np.ndarray  # (B, 3) reference positions of the tile's points
     point_displacement_m: np.ndarray | None  # (P, 3) at every finite-element point; None: nothing moved
+    history: ContactHistory | None = None  # where the contact nodes stick, for the next frame
 
     def torque_about(self, point_m: np.ndarray) -> np.ndarray:
         """Torque (3,) about `point_m` of the forces the probe exerts on the tissue, applied where the
@@ -134,10 +142,11 @@ class ProbeIndenter:
 
 
 def solve_contact(mechanics: Mechanics, probe: Probe, pose: Pose, back_projection: BackProjection,
-                  friction: Friction | None) -> ContactResult:
-    """Contact (and friction, unless `friction` is None or frictionless) for one pose. A probe that does not
-    reach the tissue returns a zero result without any FEM work. Raises ContactError for a pose too deep for
-    the model; other failed checks are in the result (`problems`, `require_sound`)."""
+                  friction: Friction | None, history: ContactHistory | None = None) -> ContactResult:
+    """Contact (and friction, unless `friction` is None or frictionless) for one pose, continuing from the
+    previous frame's `history` (forgotten after a jump, `friction.history_for`). A probe that does not reach
+    the tissue returns a zero result without any FEM work. Raises ContactError for a pose too deep for the
+    model; other failed checks are in the result (`problems`, `require_sound`)."""
     if not back_projection.in_contact:
         return _no_contact(in_contact=False)
     depth_limit = MAX_INDENTATION_FRACTION * _phantom_depth(mechanics)
@@ -146,9 +155,10 @@ def solve_contact(mechanics: Mechanics, probe: Probe, pose: Pose, back_projectio
                            f"{min(depth_limit, probe.body_height_m) * 1e3:.2f} mm "
                            f"({MAX_INDENTATION_FRACTION:g} x phantom depth, at most the probe body height) "
                            "of the small-strain contact model")
-    translation = back_projection.rigid_displacement(back_projection.contact_point_m[None])[0]
-    return solve_indenter(mechanics, ProbeIndenter(probe, pose), translation,
-                          back_projection.indentation_m, friction)
+    if friction is not None:
+        history = history_for(probe, history, pose, friction.history_reset_m)
+    return solve_indenter(mechanics, ProbeIndenter(probe, pose), back_projection.rigid_displacement,
+                          back_projection.indentation_m, friction, history)
 
 
 def _phantom_depth(mechanics: Mechanics) -> float:
@@ -172,19 +182,23 @@ class _ActiveSet:
     grazing: np.ndarray  # nodes carried without friction (see _iterate)
     released: np.ndarray  # nodes released for pulling during the current stage
     normal_force: np.ndarray  # lambda, (B,)
-    hold_force: np.ndarray  # mu of sticking nodes, (B,)
     forces: np.ndarray  # (B, 3)
     displacement: np.ndarray  # (B, 3)
+    targets: np.ndarray | None = None  # (B, 3) where each node sticks (friction only), phantom frame
+    slip_direction: np.ndarray | None = None  # (B, 3) unit, in the tangent plane: friction force on a slipping node
+    slip_force: np.ndarray | None = None  # (B,) magnitude of that force, tau0 A + alpha lambda of the last iteration
+    switches: np.ndarray | None = None  # (B,) how often each node went from slip back to stick in this stage
 
 
-def solve_indenter(mechanics: Mechanics, indenter, translation_m: np.ndarray, indentation_m: float,
-                   friction: Friction | None) -> ContactResult:
-    """The contact solve for any convex rigid indenter moving by `translation_m` from first contact, on the
-    tile that covers the top-surface nodes it can reach.
+def solve_indenter(mechanics: Mechanics, indenter, rigid_displacement, indentation_m: float,
+                   friction: Friction | None, history: ContactHistory | None = None) -> ContactResult:
+    """The contact solve for any convex rigid indenter moved by `rigid_displacement` (points -> displacement,
+    the rigid motion from first contact), on the tile that covers the top-surface nodes it can reach.
+    `history`: the anchors of the previous frame (`friction.py`), None for a frame without one.
 
     `indenter` needs `beam` (unit direction into the tissue), `project(points)`, `signed_distance(points)` and
-    `closest(points)`
-    as `ProbeIndenter` has them (a validation test passes a flat punch).
+    `closest(points)` as `ProbeIndenter` has them (a validation test passes a flat punch), and `pose` for a
+    history.
     """
     timings: dict[str, float] = {}
     top = mechanics.top_points_m
@@ -198,8 +212,8 @@ def solve_indenter(mechanics: Mechanics, indenter, translation_m: np.ndarray, in
         tile, prepared = contact_tile(mechanics, lower, upper)
         if prepared:
             timings["contact_prepare"] = timings.get("contact_prepare", 0.0) + time.perf_counter() - start
-        result, top_gap = _solve_on_tile(mechanics, tile, indenter, translation_m, indentation_m, friction,
-                                         timings)
+        result, top_gap = _solve_on_tile(mechanics, tile, indenter, rigid_displacement, indentation_m, friction,
+                                         history, timings)
         penetrating = tile.outside & (top_gap < -PENETRATION_TOLERANCE_M)
         if not penetrating.any():
             return result
@@ -209,8 +223,8 @@ def solve_indenter(mechanics: Mechanics, indenter, translation_m: np.ndarray, in
     return result  # still penetrating: its max_penetration_m says so, and require_sound refuses it
 
 
-def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, translation_m, indentation_m,
-                   friction, timings) -> tuple[ContactResult, np.ndarray]:
+def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, rigid_displacement, indentation_m,
+                   friction, history, timings) -> tuple[ContactResult, np.ndarray]:
     """The solve on one tile, and the signed distance of every deformed top-surface point to the probe."""
     start = time.perf_counter()
     x = tile.points_m
@@ -218,19 +232,22 @@ def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, translatio
     state = _ActiveSet(required=np.where(overlap > 0, overlap, 0.0) * (normal @ indenter.beam),
                        normal=normal, active=overlap > 0, stick=np.zeros(len(x), bool),
                        grazing=np.zeros(len(x), bool), released=np.zeros(len(x), bool),
-                       normal_force=np.zeros(len(x)), hold_force=np.zeros(len(x)),
-                       forces=np.zeros((len(x), 3)), displacement=np.zeros((len(x), 3)))
+                       normal_force=np.zeros(len(x)), forces=np.zeros((len(x), 3)),
+                       displacement=np.zeros((len(x), 3)))
     iterations, converged = _iterate(tile, indenter, state, None)
     state.released[:] = False
     stages = ["contact"]
     timings["contact"] = time.perf_counter() - start
 
-    tangential = np.array([translation_m[0], translation_m[1], 0.0])
-    slide = float(np.linalg.norm(tangential))
-    if (friction is not None and not friction.frictionless and converged
-            and slide > 1e-9 * max(indentation_m, 1e-12)):
+    if friction is not None and not friction.frictionless and converged and state.active.any():
         start = time.perf_counter()
-        more, converged = _iterate(tile, indenter, state, (friction, tangential / slide, slide))
+        pose = getattr(indenter, "pose", None)
+        state.targets = stick_targets(x, tile.points, pose, rigid_displacement, history)
+        state.slip_direction = np.zeros((len(x), 3))
+        state.slip_force = np.zeros(len(x))
+        state.switches = np.zeros(len(x), int)
+        state.stick = state.active.copy()  # every contact node starts stuck; return mapping lets some slip
+        more, converged = _iterate(tile, indenter, state, friction)
         iterations += more
         stages.append("friction")
         timings["friction"] = time.perf_counter() - start
@@ -246,6 +263,7 @@ def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, translatio
     # a nodal estimate for P2 (whose consistent vertex loads vanish).
     pressure = np.where(state.active, state.normal_force / area, 0.0)
     total = state.forces.sum(axis=0)
+    pose = getattr(indenter, "pose", None)
     return ContactResult(
         in_contact=True, indentation_m=float(indentation_m), contact_force_n=total,
         normal_force_n=float(total @ indenter.beam), contact_area_m2=float(area[state.active].sum()),
@@ -253,14 +271,16 @@ def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, translatio
         min_contact_pressure_pa=float(pressure[state.active].min()) if state.active.any() else 0.0,
         iterations=iterations, converged=converged, min_det_f=min_det_f, stages=tuple(stages),
         stage_seconds=timings, tile=tile, nodal_forces_n=state.forces, contact_pressure_pa=pressure,
-        active=state.active.copy(), stick=state.stick.copy(), contact_normals=state.normal,
-        surface_displacement_m=state.displacement,
-        surface_points_m=x, point_displacement_m=field), gap
+        active=state.active.copy(), stick=state.stick & state.active, contact_normals=state.normal,
+        surface_displacement_m=state.displacement, surface_points_m=x, point_displacement_m=field,
+        history=None if pose is None else history_after(pose, tile.points, x + state.displacement,
+                                                        state.active)), gap
 
 
-def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction_setup) -> tuple[int, bool]:
-    """Semi-smooth active-set iterations on the condensed system until the sets stop changing and every
-    contact node lies on the probe's surface (within PENETRATION_TOLERANCE_M of its closest point).
+def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | None) -> tuple[int, bool]:
+    """Semi-smooth active-set iterations on the condensed system until the sets stop changing, every contact
+    node lies on the probe's surface (within PENETRATION_TOLERANCE_M of its closest point) and, with
+    friction, every slip direction has settled (return mapping).
 
     With friction, a node on the rim of the contact can cycle: inactive, it is dragged into the probe; active,
     its adhesion tau0 (which does not vanish with the pressure) pulls it off. Such a node, penetrating again
@@ -272,10 +292,9 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction_setup) -> tupl
     for iteration in range(1, MAX_ACTIVE_SET_ITERATIONS + 1):
         active = np.flatnonzero(s.active)
         s.normal_force[:] = 0.0
-        s.hold_force[:] = 0.0
         s.forces[:] = 0.0
         if len(active):
-            _solve_linear(compliance, tile.load_area_m2, s, active, friction_setup)
+            _solve_linear(compliance, x, s, active, friction)
         dofs = (3 * active[:, None] + np.arange(3)).ravel()
         # C is symmetric: gathering its rows is contiguous, its columns are not.
         s.displacement = (s.forces[active].ravel() @ tile.compliance[dofs]).reshape(n_points, 3)
@@ -300,56 +319,103 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction_setup) -> tupl
             s.normal[holding] = normal[holding]
             s.required[holding] = np.einsum("ij,ij->i", surface_point - x[holding], normal[holding])
             s.active |= penetrating
-            if friction_setup is not None:
+            if friction is not None:
                 s.grazing |= penetrating & s.released
+                s.stick |= penetrating & ~s.grazing
+                s.slip_direction[holding] = _unit(_tangential(s.slip_direction[holding], s.normal[holding]))
             changed = True
-        if friction_setup is not None:
-            friction, direction, slide = friction_setup
-            along = s.displacement @ direction
-            limit = friction.tau0_pa * tile.load_area_m2 + friction.alpha * s.normal_force
-            overshoot = s.active & ~s.stick & ~s.grazing & ~pulling & (along > slide * (1 + 1e-9))
-            slipping = s.stick & ~pulling & (s.hold_force > limit * (1 + 1e-9))
-            if overshoot.any() or slipping.any():
-                s.stick = (s.stick | overshoot) & ~slipping
-                changed = True
+        if friction is not None and _return_mapping(tile, s, friction, deformed, pulling):
+            changed = True
         if not changed:
             return iteration, True
     return MAX_ACTIVE_SET_ITERATIONS, False
 
 
-def _solve_linear(compliance4: np.ndarray, area: np.ndarray, s: _ActiveSet, active: np.ndarray,
-                  friction_setup) -> None:
-    """One linear solve for a fixed active/stick set: normal forces lambda (and holding forces mu)."""
+def _return_mapping(tile: ContactTile, s: _ActiveSet, friction: Friction, deformed: np.ndarray,
+                    pulling: np.ndarray) -> bool:
+    """Stick-slip update of one iteration (return mapping on the augmented tangential force); True when a
+    node changed state or a slip direction turned.
+
+    Each contact node's trial force xi = t + k a combines its tangential force t with how far its anchor is
+    (a, tangential, from the node to the anchor), k the node's own tangential stiffness. Within the friction
+    limit tau0 A + alpha lambda the node sticks; beyond it, it slips with the limit force along xi. One test
+    for both states (a sticking node has a = 0, a slipping one t at the limit) keeps the sets from cycling,
+    as separate force and slip tests would. A node that still goes back and forth (on the rim of a P2 contact,
+    where the pressure and so its friction nearly vanish) is carried without friction, like a grazing node.
+    The slip force is that of the last iteration's lambda, so that each
+    linear solve stays symmetric (a frictional column alpha lambda would let a neighbour's pressure pull a rim
+    node off and back on forever); the iterations go on until it has settled as well."""
+    limit = friction.tau0_pa * tile.load_area_m2 + friction.alpha * np.maximum(s.normal_force, 0.0)
+    frictional = s.active & ~s.grazing & ~pulling
+    towards_anchor = np.where(s.stick[:, None], 0.0, _tangential(s.targets - deformed, s.normal))
+    trial = _tangential(s.forces, s.normal) + tile.tangential_stiffness_n_m[:, None] * towards_anchor
+    sticks = frictional & (np.linalg.norm(trial, axis=1) <= limit * (1 + 1e-9))
+    slips = frictional & ~sticks
+    direction = _unit(trial)
+    turning = slips & ~s.stick & (np.linalg.norm(direction - s.slip_direction, axis=1) > SLIP_DIRECTION_TOLERANCE)
+    lagging = slips & ~s.stick & (np.abs(limit - s.slip_force) > SLIP_DIRECTION_TOLERANCE * limit)
+    switched = frictional & (sticks != s.stick)
+    s.switches += switched & sticks
+    cycling = frictional & (s.switches > MAX_STICK_SLIP_SWITCHES)
+    s.grazing |= cycling
+    s.slip_force = limit
+    if not (switched.any() or turning.any() or lagging.any()):
+        return False
+    # A node that was slipping turns half way to its new trial direction: followed in full, the direction
+    # of a long slide can flip between two sides of its anchor for ever.
+    s.slip_direction[slips] = np.where(s.stick[slips, None], direction[slips],
+                                       _unit(s.slip_direction[slips] + direction[slips]))
+    s.stick = np.where(frictional, sticks, s.stick)
+    return True
+
+
+def _tangential(vectors: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    return vectors - np.einsum("ij,ij->i", vectors, normals)[:, None] * normals
+
+
+def _unit(vectors: np.ndarray) -> np.ndarray:
+    length = np.linalg.norm(vectors, axis=1, keepdims=True)
+    return np.divide(vectors, length, out=np.zeros_like(vectors), where=length > 0)
+
+
+def _solve_linear(compliance4: np.ndarray, x: np.ndarray, s: _ActiveSet, active: np.ndarray,
+                  friction: Friction | None) -> None:
+    """One linear solve for fixed contact and stick sets (symmetric positive definite).
+
+    A sticking node is held wholly: normally on the probe's tangent plane, tangentially at its anchor, by a
+    force of three unknown components. Every other contact node is held only normally, by lambda along nu,
+    plus, while it slips, its friction force along its slip direction (known in this solve)."""
+    block = compliance4[active][:, :, active]  # (A, 3, A, 3)
     normal = s.normal[active]
-    if friction_setup is None:
-        block = compliance4[active][:, :, active]  # (A, 3, A, 3)
-        matrix = np.einsum("ia,iajb,jb->ij", normal, block, normal)
-        lam = np.linalg.solve(matrix, s.required[active])
-        s.normal_force[active] = lam
-        s.forces[active] = lam[:, None] * normal
-        return
-    friction, direction, slide = friction_setup
-    stuck = active[s.stick[active]]
-    slipping = ~s.stick[active] & ~s.grazing[active]
-    nodes = np.concatenate([active, stuck])
-    # Constraint rows: the normal of each active node, the slide direction of each sticking node.
-    rows = np.vstack([normal, np.broadcast_to(direction, (len(stuck), 3))])
-    # Unknowns: lambda (force along nu, plus alpha lambda along d while slipping) and mu (along d).
-    columns = np.vstack([normal + friction.alpha * slipping[:, None] * direction,
-                         np.broadcast_to(direction, (len(stuck), 3))])
-    block = compliance4[nodes][:, :, nodes]
-    matrix = np.einsum("ia,iajb,jb->ij", rows, block, columns)
-    adhesion = np.zeros((len(nodes), 3))
-    adhesion[:len(active)] = (friction.tau0_pa * area[active] * slipping)[:, None] * direction
-    rhs = np.concatenate([s.required[active], np.full(len(stuck), slide)])
-    rhs -= np.einsum("ia,iajb,jb->i", rows, block, adhesion)
+    stuck = s.stick[active]
+    held, free = np.flatnonzero(stuck), np.flatnonzero(~stuck)
+    if friction is None:
+        friction_force = np.zeros((len(free), 3))
+    else:
+        slipping = ~s.grazing[active[free]]
+        friction_force = (s.slip_force[active[free]] * slipping)[:, None] * s.slip_direction[active[free]]
+    c_hh, c_hf = block[held][:, :, held], block[held][:, :, free]
+    c_ff = block[free][:, :, free]
+    n_held, n_free = 3 * len(held), len(free)
+    matrix = np.empty((n_held + n_free, n_held + n_free))
+    matrix[:n_held, :n_held] = c_hh.reshape(n_held, n_held)
+    matrix[:n_held, n_held:] = np.einsum("iajb,jb->iaj", c_hf, normal[free]).reshape(n_held, n_free)
+    matrix[n_held:, :n_held] = matrix[:n_held, n_held:].T
+    matrix[n_held:, n_held:] = np.einsum("ia,iajb,jb->ij", normal[free], c_ff, normal[free])
+    anchored = active[held]
+    held_displacement = (s.required[anchored, None] * normal[held]
+                         + _tangential(s.targets[anchored] - x[anchored], normal[held]) if len(held) else
+                         np.zeros((0, 3)))
+    rhs = np.concatenate([
+        held_displacement.ravel() - np.einsum("iajb,jb->ia", c_hf, friction_force).ravel(),
+        s.required[active[free]] - np.einsum("ia,iajb,jb->i", normal[free], c_ff, friction_force)])
     solution = np.linalg.solve(matrix, rhs)
-    lam, mu = solution[:len(active)], solution[len(active):]
-    s.normal_force[active] = lam
-    s.hold_force[stuck] = mu
-    forces = lam[:, None] * columns[:len(active)] + adhesion[:len(active)]
-    s.forces[active] = forces
-    s.forces[stuck] += mu[:, None] * direction
+    held_forces = solution[:n_held].reshape(-1, 3)
+    lam = solution[n_held:]
+    s.forces[anchored] = held_forces
+    s.forces[active[free]] = lam[:, None] * normal[free] + friction_force
+    s.normal_force[anchored] = np.einsum("ij,ij->i", held_forces, normal[held])
+    s.normal_force[active[free]] = lam
 
 
 def element_det_f(mechanics: Mechanics, result: ContactResult) -> np.ndarray:

@@ -1,0 +1,118 @@
+"""Adhesion friction with memory: bounds, sliding drag and hysteresis, and the history across frames."""
+import numpy as np
+import pytest
+
+from deformus_ros.backprojection import back_project
+from deformus_ros.experiments import vessel_ring
+from deformus_ros.mechanics import assembly, contact
+from deformus_ros.mechanics.fields import displacement_at
+from deformus_ros.pipeline import Simulator
+from deformus_ros.pose import tilted_pose_mm
+from deformus_ros.scene import Friction, load_scene
+
+FULLY_STUCK = Friction(tau0_pa=1e12, alpha=0.0)  # a limit no contact node reaches
+
+
+@pytest.fixture(scope="module")
+def coarse(scene_path):
+    scene = load_scene(scene_path, ["mesh.level=coarse"])
+    return scene, assembly.precompute(scene)
+
+
+def along_normal(scene, x_mm, tilt_deg, indentation_mm):
+    """The probe tilted about its elevation axis, pressed `indentation_mm` along its beam from first contact."""
+    pressed = tilted_pose_mm([x_mm, 0, -5], tilt_about_elevation_deg=tilt_deg)
+    reference = back_project(scene.probe, scene.box, pressed).reference_pose
+    return reference.moved_to(reference.position_m + reference.beam_direction * indentation_mm * 1e-3)
+
+
+def solve(scene, mechanics, pose, friction, history=None):
+    result = contact.solve_contact(mechanics, scene.probe, pose, back_project(scene.probe, scene.box, pose),
+                                   friction, history)
+    result.require_sound()
+    return result
+
+
+def vessel_shift(scene, mechanics, result):
+    return displacement_at(mechanics, result.point_displacement_m, vessel_ring(scene)).mean(axis=0)
+
+
+@pytest.mark.parametrize("tilt_deg, indentation_mm", [(0, 2), (20, 3)])
+def test_adhesion_lies_between_frictionless_and_fully_stuck(coarse, tilt_deg, indentation_mm):
+    scene, mechanics = coarse
+    pose = along_normal(scene, 0, tilt_deg, indentation_mm)
+    results = {name: solve(scene, mechanics, pose, friction)
+               for name, friction in (("frictionless", None), ("adhesion", scene.friction),
+                                      ("stuck", FULLY_STUCK))}
+    # The friction stage runs whenever the law and the contact call for it, straight-down indentation too.
+    assert results["adhesion"].stages == ("contact", "friction")
+    for quantity in (lambda r: r.contact_force_n, lambda r: vessel_shift(scene, mechanics, r)):
+        free, adhesion, stuck = (quantity(results[name]) for name in ("frictionless", "adhesion", "stuck"))
+        # Components that symmetry makes zero carry mesh noise: 2 % of the vector's size.
+        noise = 0.02 * np.linalg.norm(adhesion)
+        assert np.all(adhesion >= np.minimum(free, stuck) - noise), (free, adhesion, stuck)
+        assert np.all(adhesion <= np.maximum(free, stuck) + noise), (free, adhesion, stuck)
+    # Holding the skin makes the tissue stiffer under the probe.
+    normal = {name: r.normal_force_n for name, r in results.items()}
+    assert normal["frictionless"] < normal["adhesion"] < normal["stuck"]
+
+
+def test_sliding_drags_the_vessel_until_it_slips_and_reversing_shows_hysteresis(coarse):
+    scene, mechanics = coarse
+    forward = np.arange(0.0, 3.01, 0.5)
+    path = np.concatenate([forward, forward[-2::-1]])
+
+    def slide(friction):
+        history, rows = None, []
+        for x_mm in path:
+            result = solve(scene, mechanics, tilted_pose_mm((x_mm, 0, -2)), friction, history)
+            history = result.history
+            rows.append((result.contact_force_n[0], vessel_shift(scene, mechanics, result)[0]))
+        return np.array(rows)
+
+    adhesion, frictionless = slide(scene.friction), slide(None)
+    n = len(forward)
+    lateral_force, vessel_x = adhesion[:n, 0], adhesion[:n, 1]
+    # Dragged along with the probe, by less than the probe moved.
+    drag = vessel_x - frictionless[:n, 1]
+    assert np.all(np.diff(drag[:4]) > 0)
+    assert 0 < drag[-1] < forward[-1] * 1e-3
+    # The lateral force rises while the skin sticks, then plateaus once it slips.
+    steps = np.diff(lateral_force)
+    assert steps[0] > 0 and abs(steps[-1]) < 0.5 * steps[0]
+    assert lateral_force[-1] > 0.2 * abs(frictionless[:n, 0]).max() + 0.1
+    # Back along the same path the force and the vessel lag behind: hysteresis.
+    back_force, back_x = adhesion[n - 1:, 0][::-1], adhesion[n - 1:, 1][::-1]
+    assert np.all(back_force[:-1] < lateral_force[:-1] - 0.25 * lateral_force[-1])
+    assert np.all(back_x[:-1] < vessel_x[:-1])
+    # Frictionless, the solution depends on the pose alone: no drag, no hysteresis.
+    assert np.array_equal(frictionless[:n], frictionless[n - 1:][::-1])
+
+
+def test_history_is_kept_along_a_sequence_forgotten_after_a_jump_and_repeatable(coarse):
+    scene, mechanics = coarse
+    first, second = tilted_pose_mm((0, 0, -2)), tilted_pose_mm((1, 0, -2))
+    carried = solve(scene, mechanics, second, scene.friction, solve(scene, mechanics, first, scene.friction).history)
+    fresh = solve(scene, mechanics, second, scene.friction)
+    assert carried.contact_force_n[0] > fresh.contact_force_n[0] + 0.02  # dragged from where it stuck
+    again = solve(scene, mechanics, second, scene.friction, solve(scene, mechanics, first, scene.friction).history)
+    assert np.array_equal(again.point_displacement_m, carried.point_displacement_m)
+    # A jump beyond friction.history_reset_mm starts afresh.
+    far = tilted_pose_mm((1 + scene.friction.history_reset_m * 1e3 + 0.5, 0, -2))
+    jumped = solve(scene, mechanics, far, scene.friction, carried.history)
+    assert np.array_equal(jumped.point_displacement_m, solve(scene, mechanics, far, scene.friction).point_displacement_m)
+
+
+def test_the_simulator_carries_friction_through_a_sequence(scene_path, coarse):
+    scene, _ = coarse
+    simulator = Simulator(scene, "preview")
+    first, second = tilted_pose_mm((0, 0, -2)), tilted_pose_mm((1, 0, -2))
+    simulator.deform(first)
+    carried = simulator.deform(second).contact.contact_force_n
+    simulator.forget_contact()
+    fresh = simulator.deform(second).contact.contact_force_n
+    assert carried[0] > fresh[0] + 0.02
+    # Losing contact forgets where the skin stuck.
+    simulator.deform(first)
+    simulator.deform(tilted_pose_mm((0, 0, 3)))
+    assert np.array_equal(simulator.deform(second).contact.contact_force_n, fresh)
