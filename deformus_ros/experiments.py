@@ -4,7 +4,8 @@
   expansion against the undeformed (SCUS-style) map.
 - Fig. 2: the vessel's centre depth and flattening in the image against indentation.
 - Fig. 3: envelope correlation against elevational offset, with a re-seeded map as the control.
-- Fig. 4: the vessel's lateral shift under an oblique indentation, with and without friction.
+- Fig. 4: the vessel's lateral shift under an oblique indentation, and under a sideways slide, with and
+  without friction.
 """
 from __future__ import annotations
 
@@ -49,6 +50,7 @@ def uniformity(simulator: Simulator, poses: list[Pose]) -> UniformityRow:
     squares: dict[str, list[float]] = {"undeformed": [], "deformed": [], "ablated": []}
     void_depths = []
     for pose in poses:
+        simulator.forget_contact()  # each pose its own press, not a slide from the previous one
         deformation = simulator.deform(pose)
         if deformation.displacement_at is None:
             raise ValueError("uniformity needs poses in contact with the tissue")
@@ -138,10 +140,32 @@ def friction_shift(simulator: Simulator, frictionless: Simulator, tilt_deg: floa
     ring = vessel_ring(simulator.scene)
     shifts = {}
     for name, sim in (("with friction", simulator), ("frictionless", frictionless)):
+        sim.forget_contact()  # one press from first contact
         u = sim.deform(pose).displacement_at(ring)
         shifts[name] = float(np.mean(u[:, 0]))
     shifts["probe tangential motion x"] = float(pose.position_m[0] - reference.position_m[0])
     return shifts
+
+
+def sliding_drag(simulator: Simulator, frictionless: Simulator, indentation_mm: float = 2.0,
+                 slide_mm: float = 3.0, step_mm: float = 0.5) -> dict[str, float]:
+    """Fig. 4, sliding: the untilted probe pressed `indentation_mm` over the vessel, slid laterally (phantom x)
+    by `slide_mm` in steps and back. The vessel ring's mean lateral shift and the lateral force at the far
+    end and back at the start, with the scene's friction (carried from frame to frame) and without."""
+    centre = np.asarray(simulator.scene.inclusions[0].center_m) * 1e3
+    forward = np.arange(0.0, slide_mm + 1e-9, step_mm)
+    path = np.concatenate([forward, forward[-2::-1]])
+    ring = vessel_ring(simulator.scene)
+    result = {"probe motion x": slide_mm * 1e-3}
+    for name, sim in (("with friction", simulator), ("frictionless", frictionless)):
+        sim.forget_contact()
+        for i, x_mm in enumerate(path):
+            deformation = sim.deform(tilted_pose_mm([centre[0] + x_mm, centre[1], -indentation_mm]))
+            if i in (len(forward) - 1, len(path) - 1):
+                where = "far end" if i == len(forward) - 1 else "back at start"
+                result[f"{name} vessel shift x, {where}"] = float(np.mean(deformation.displacement_at(ring)[:, 0]))
+                result[f"{name} lateral force, {where}"] = float(deformation.contact.contact_force_n[0])
+    return result
 
 
 def elevational_correlation(simulator: Simulator, pose: Pose, offsets_mm=(0, 0.1, 0.2, 0.3, 0.5, 1.0, 2.0),
@@ -151,6 +175,7 @@ def elevational_correlation(simulator: Simulator, pose: Pose, offsets_mm=(0, 0.1
     speckle = []
     for offset in offsets_mm:
         moved = pose.moved_to(pose.position_m + pose.rotation[:, 1] * offset * 1e-3)
+        simulator.forget_contact()  # each offset its own press: the speckle moves with the probe alone
         speckle.append(speckle_pattern(simulator.simulate(moved)))
     result = {"offset mm": list(offsets_mm), "correlation": [image_correlation(speckle[0], e) for e in speckle]}
     if reseeded is not None:

@@ -201,18 +201,29 @@ def paper_fig_3(quick: bool):
 
 
 def paper_fig_4(quick: bool):
-    from ..experiments import friction_shift
+    from ..experiments import friction_shift, sliding_drag
     from ..pipeline import Simulator
     simulator = Simulator(_scene(), "preview")
     frictionless = Simulator(_scene("effects.friction=off"), "preview")
     rows = []
     for tilt in ((20,) if quick else (10, 20, 30)):
         shift = friction_shift(simulator, frictionless, tilt_deg=tilt)
-        rows.append({"tilt deg": tilt, "vessel shift with friction mm": shift["with friction"] * 1e3,
+        rows.append({"motion": f"press along the normal, tilt {tilt} deg",
+                     "vessel shift with friction mm": shift["with friction"] * 1e3,
                      "frictionless mm": shift["frictionless"] * 1e3,
                      "probe tangential motion mm": shift["probe tangential motion x"] * 1e3})
-    return rows, ["Oblique indentation of 3 mm along the probe's normal, tilted about its elevation axis; the "
-                  "vessel ring's mean lateral (phantom x) displacement."]
+    slide = sliding_drag(simulator, frictionless)
+    for where in ("far end", "back at start"):
+        rows.append({"motion": f"slide 3 mm sideways at 2 mm and back: {where}",
+                     "vessel shift with friction mm": slide[f"with friction vessel shift x, {where}"] * 1e3,
+                     "frictionless mm": slide[f"frictionless vessel shift x, {where}"] * 1e3,
+                     "probe tangential motion mm": slide["probe motion x"] * 1e3 if where == "far end" else 0.0,
+                     "lateral force with friction N": slide[f"with friction lateral force, {where}"],
+                     "frictionless N": slide[f"frictionless lateral force, {where}"]})
+    return rows, ["Oblique indentation of 3 mm along the probe's normal, tilted about its elevation axis, and an "
+                  "untilted probe slid sideways in 0.5 mm steps with friction carried from frame to frame; the "
+                  "vessel ring's mean lateral (phantom x) displacement. Back at the start, the friction case "
+                  "stays dragged the other way (hysteresis); frictionless depends on the pose alone."]
 
 
 def latency(quick: bool):
