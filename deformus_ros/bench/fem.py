@@ -1,11 +1,11 @@
-"""What mechanical accuracy costs in time: mesh levels of the default phantom.
+"""What mechanical accuracy costs in time: mesh levels and element orders of the default phantom.
 
     .venv/bin/python -m deformus_ros.bench.fem [--quick]   (also a section of `deformus bench`)
 
 Per level: cold precompute (mesh, assembly, factorisation), warm start (new process: read the
 cache, factorise), a frame's contact + friction solve with its field recovery and checks (the first frame
-also condenses its tile), displacement at 1e5 points (point
-location, interpolation), and the vessel's displacement difference to the finest level. Timings are medians;
+also condenses its tile), displacement at 1e5 points (point location, interpolation), and the error of each
+accuracy quantity against the most accurate configuration (a convergence study). Timings are medians;
 the machine is shared, so expect noise. Run with OPENBLAS_NUM_THREADS=1 (set here when run as a script):
 threaded BLAS on small dense blocks is slower and erratic on two busy cores.
 """
@@ -39,13 +39,51 @@ def _vessel_points(scene) -> np.ndarray:
     return np.stack([c[0] + radius * np.cos(angle.ravel()), y.ravel(), c[2] + radius * np.sin(angle.ravel())], 1)
 
 
+def _lumen_points(scene) -> np.ndarray:
+    """The lumen's boundary in the plane y = 0 (reference positions)."""
+    vessel = next(inc for inc in scene.inclusions if inc.name == "vessel")
+    angle = np.linspace(0, 2 * np.pi, 72, endpoint=False)
+    c = np.asarray(vessel.center_m)
+    return np.stack([c[0] + vessel.inner_radius_m * np.cos(angle), np.zeros_like(angle),
+                     c[2] + vessel.inner_radius_m * np.sin(angle)], 1)
+
+
+# The accuracy case: the untilted probe pressed 2 mm straight down over the vessel, frictionless (as an
+# independent solver would be set up), where force, vessel and lumen are compared between meshes.
+ACCURACY_INDENTATION_MM = 2.0
+ACCURACY_QUANTITIES = ("force_n", "vessel_uz_m", "lumen_squeeze", "contact_area_m2")
+
+
+def _accuracy(scene, mechanics) -> dict:
+    from deformus_ros.backprojection import back_project
+    from deformus_ros.mechanics import contact, fields
+    from deformus_ros.pose import tilted_pose_mm
+    pose = tilted_pose_mm((0, 0, -ACCURACY_INDENTATION_MM))
+    result = contact.solve_contact(mechanics, scene.probe, pose, back_project(scene.probe, scene.box, pose), None)
+    result.require_sound()
+    ring, lumen = _vessel_points(scene), _lumen_points(scene)
+    moved = lumen + fields.displacement_at(mechanics, result.point_displacement_m, lumen)
+    return dict(force_n=result.normal_force_n,
+                vessel_uz_m=float(np.nanmean(fields.displacement_at(mechanics, result.point_displacement_m,
+                                                                     ring)[:, 2])),
+                lumen_squeeze=float(1 - np.ptp(moved[:, 2]) / np.ptp(lumen[:, 2])),
+                contact_area_m2=result.contact_area_m2)
+
+
+def configurations(quick: bool) -> list[tuple[str, int]]:
+    """(mesh level, element order), the last the reference the others are compared with."""
+    if quick:
+        return [("coarse", 1), ("default", 1), ("coarse", 2)]
+    return [("coarse", 1), ("default", 1), ("fine", 1), ("coarse", 2), ("default", 2)]
+
+
 def run(quick: bool = False) -> dict:
     from deformus_ros.mechanics import assembly, contact, fields
     from deformus_ros.backprojection import back_project
     from deformus_ros.paths import default_scene_path
     from deformus_ros.scene import load_scene
 
-    levels = ("coarse", "default") if quick else ("coarse", "default", "fine")
+    configs = configurations(quick)
     repeats = 5 if quick else 15
     rng = np.random.default_rng(0)
     points = rng.uniform([-15e-3, -2.5e-3, -20e-3], [15e-3, 2.5e-3, 0.0], (100_000, 3))
@@ -54,8 +92,9 @@ def run(quick: bool = False) -> dict:
         previous = os.environ.get("DEFORMUS_CACHE")
         os.environ["DEFORMUS_CACHE"] = cache
         try:
-            for level in levels:
-                scene = load_scene(default_scene_path(), [f"mesh.level={level}"])
+            for level, order in configs:
+                name = f"{level} P{order}"
+                scene = load_scene(default_scene_path(), [f"mesh.level={level}", f"mesh.element_order={order}"])
                 assembly._MEMORY.clear()
                 start = time.perf_counter()
                 mechanics = assembly.precompute(scene)
@@ -78,56 +117,62 @@ def run(quick: bool = False) -> dict:
                 pose = _poses()[1]
                 result = contact.solve_contact(mechanics, scene.probe, pose,
                                                back_project(scene.probe, scene.box, pose), scene.friction)
-                vessel_u[level] = fields.displacement_at(mechanics, result.point_displacement_m,
-                                                         _vessel_points(scene))
+                vessel_u[name] = fields.displacement_at(mechanics, result.point_displacement_m,
+                                                        _vessel_points(scene))
                 q = mechanics.mesh.quality
-                rows[level] = dict(nodes=q.n_nodes, tets=q.n_tets, order=mechanics.order,
-                                   condensed_dofs=int(result.tile.compliance.shape[0]), min_gamma=q.min_gamma,
-                                   precompute_s=cold, warm_start_s=warm, stages_s=dict(mechanics.seconds),
-                                   frame_ms=statistics.median(frame_ms),
-                                   frame_p90_ms=float(np.percentile(frame_ms, 90)),
-                                   displacement_1e5_ms=statistics.median(field_ms),
-                                   iterations=max(iterations))
+                rows[name] = dict(nodes=q.n_nodes, tets=q.n_tets, order=mechanics.order,
+                                  dofs=int(mechanics.stiffness.shape[0]),
+                                  condensed_dofs=int(result.tile.compliance.shape[0]), min_gamma=q.min_gamma,
+                                  precompute_s=cold, warm_start_s=warm, stages_s=dict(mechanics.seconds),
+                                  frame_ms=statistics.median(frame_ms),
+                                  frame_p90_ms=float(np.percentile(frame_ms, 90)),
+                                  displacement_1e5_ms=statistics.median(field_ms),
+                                  iterations=max(iterations), **_accuracy(scene, mechanics))
         finally:
             if previous is None:
                 os.environ.pop("DEFORMUS_CACHE", None)
             else:
                 os.environ["DEFORMUS_CACHE"] = previous
             assembly._MEMORY.clear()
-    finest = vessel_u[levels[-1]]
+    reference = f"{configs[-1][0]} P{configs[-1][1]}"
+    finest = vessel_u[reference]
     scale = np.nanmax(np.linalg.norm(finest, axis=1))
-    for level in levels:
-        difference = np.linalg.norm(vessel_u[level] - finest, axis=1)
-        rows[level]["vessel_max_diff_um"] = 1e6 * float(np.nanmax(difference))
-        rows[level]["vessel_rel_diff"] = float(np.nanmax(difference) / scale)
-    return {"levels": rows, "reference_level": levels[-1], "vessel_max_displacement_um": 1e6 * float(scale)}
+    for name, row in rows.items():
+        difference = np.linalg.norm(vessel_u[name] - finest, axis=1)
+        row["vessel_max_diff_um"] = 1e6 * float(np.nanmax(difference))
+        row["vessel_rel_diff"] = float(np.nanmax(difference) / scale)
+        for quantity in ACCURACY_QUANTITIES:
+            row[f"{quantity}_error"] = row[quantity] / rows[reference][quantity] - 1
+    return {"levels": rows, "reference_level": reference, "vessel_max_displacement_um": 1e6 * float(scale)}
 
 
 def mesh_level_rows(quick: bool):
-    """`deformus bench` section: precompute, frame and displacement cost per mesh level, vessel error."""
+    """`deformus bench` section: per mesh level and element order, precompute and frame cost, and each
+    accuracy quantity's difference to the most accurate configuration (the convergence study)."""
     report = run(quick)
-    rows = [{"level": level, "nodes": r["nodes"], "element order": r["order"], "tile DOFs": r["condensed_dofs"],
+    rows = [{"mesh": name, "DOFs": r["dofs"], "tile DOFs": r["condensed_dofs"],
              "precompute s": r["precompute_s"], "warm start s": r["warm_start_s"], "frame ms": r["frame_ms"],
              "frame p90 ms": r["frame_p90_ms"], "u at 1e5 points ms": r["displacement_1e5_ms"],
-             "vessel diff. to finest mm": r["vessel_max_diff_um"] * 1e-3, "vessel rel. diff.": r["vessel_rel_diff"]}
-            for level, r in report["levels"].items()]
-    return rows, [f"Vessel displacement compared with the {report['reference_level']} level (largest vessel "
-                  f"displacement {report['vessel_max_displacement_um']:.0f} um); frame = contact + friction solve, field recovery and checks."]
+             "force N": r["force_n"], "force err.": r["force_n_error"],
+             "vessel uz err.": r["vessel_uz_m_error"], "lumen squeeze": r["lumen_squeeze"],
+             "squeeze err.": r["lumen_squeeze_error"], "contact area err.": r["contact_area_m2_error"],
+             "tilted vessel rel. diff.": r["vessel_rel_diff"]}
+            for name, r in report["levels"].items()]
+    return rows, [f"Errors against {report['reference_level']} (the most accurate configuration run), for the "
+                  f"untilted probe pressed {ACCURACY_INDENTATION_MM:g} mm over the vessel, frictionless: normal "
+                  "force, the vessel wall's mean vertical displacement, the lumen's vertical squeeze, contact "
+                  "area. 'tilted vessel rel. diff.': largest vessel-wall displacement difference at a 10 deg "
+                  f"tilt, relative to its largest displacement ({report['vessel_max_displacement_um']:.0f} um). "
+                  "Frame = contact + friction solve, field recovery and checks."]
 
 
 def _print(report: dict) -> None:
-    print(f"{'level':8} {'nodes':>7} {'tets':>7} {'P':>2} {'tile DOFs':>9} {'gamma':>6} {'precomp s':>9} "
-          f"{'warm s':>6} {'frame ms':>8} {'p90':>6} {'u@1e5 ms':>8} {'it':>3} "
-          f"{'vessel diff um':>14} {'rel':>6}")
-    for level, r in report["levels"].items():
-        print(f"{level:8} {r['nodes']:7d} {r['tets']:7d} {r['order']:2d} {r['condensed_dofs']:9d} "
-              f"{r['min_gamma']:6.3f} {r['precompute_s']:9.1f} {r['warm_start_s']:6.2f} {r['frame_ms']:8.1f} "
-              f"{r['frame_p90_ms']:6.1f} {r['displacement_1e5_ms']:8.1f} {r['iterations']:3d} "
-              f"{r['vessel_max_diff_um']:14.1f} {r['vessel_rel_diff']:6.1%}")
-    print(f"vessel difference to the {report['reference_level']} level; largest vessel displacement "
-          f"{report['vessel_max_displacement_um']:.0f} um. Precompute stages: "
-          + "; ".join(f"{k}: " + ", ".join(f"{s} {v:.1f}" for s, v in r["stages_s"].items())
-                      for k, r in report["levels"].items()))
+    for name, r in report["levels"].items():
+        print(f"{name:11} {r['dofs']:7d} DOFs, tile {r['condensed_dofs']:5d}, precompute {r['precompute_s']:6.1f} s, "
+              f"frame {r['frame_ms']:6.1f} ms, force {r['force_n']:.4f} N ({r['force_n_error']:+.1%}), vessel uz "
+              f"{r['vessel_uz_m_error']:+.1%}, squeeze {r['lumen_squeeze']:.3f} ({r['lumen_squeeze_error']:+.1%}), "
+              f"area {r['contact_area_m2_error']:+.1%}")
+    print(f"against {report['reference_level']}")
 
 
 if __name__ == "__main__":

@@ -288,16 +288,20 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
     no adhesion to speak of."""
     x = tile.points_m
     n_points = len(x)
-    compliance = tile.compliance.reshape(n_points, 3, n_points, 3)
+    active, rows = None, None
     for iteration in range(1, MAX_ACTIVE_SET_ITERATIONS + 1):
-        active = np.flatnonzero(s.active)
+        if active is None or not np.array_equal(active, np.flatnonzero(s.active)):
+            active = np.flatnonzero(s.active)
+            dofs = (3 * active[:, None] + np.arange(3)).ravel()
+            # The compliance rows of the contact nodes, gathered once per active set (stick-slip iterations
+            # keep it); C is symmetric, and gathering its rows is contiguous, its columns are not.
+            rows = tile.compliance[dofs]
         s.normal_force[:] = 0.0
         s.forces[:] = 0.0
         if len(active):
-            _solve_linear(compliance, x, s, active, friction)
-        dofs = (3 * active[:, None] + np.arange(3)).ravel()
-        # C is symmetric: gathering its rows is contiguous, its columns are not.
-        s.displacement = (s.forces[active].ravel() @ tile.compliance[dofs]).reshape(n_points, 3)
+            block = rows[:, dofs].reshape(len(active), 3, len(active), 3)
+            _solve_linear(block, x, s, active, friction)
+        s.displacement = (s.forces[active].ravel() @ rows).reshape(n_points, 3)
 
         changed = False
         force_scale = max(float(np.abs(s.normal_force).max()), 1e-300)
@@ -378,14 +382,14 @@ def _unit(vectors: np.ndarray) -> np.ndarray:
     return np.divide(vectors, length, out=np.zeros_like(vectors), where=length > 0)
 
 
-def _solve_linear(compliance4: np.ndarray, x: np.ndarray, s: _ActiveSet, active: np.ndarray,
+def _solve_linear(block: np.ndarray, x: np.ndarray, s: _ActiveSet, active: np.ndarray,
                   friction: Friction | None) -> None:
     """One linear solve for fixed contact and stick sets (symmetric positive definite).
 
     A sticking node is held wholly: normally on the probe's tangent plane, tangentially at its anchor, by a
     force of three unknown components. Every other contact node is held only normally, by lambda along nu,
-    plus, while it slips, its friction force along its slip direction (known in this solve)."""
-    block = compliance4[active][:, :, active]  # (A, 3, A, 3)
+    plus, while it slips, its friction force along its slip direction (known in this solve). `block` is the
+    compliance among the contact nodes, (A, 3, A, 3)."""
     normal = s.normal[active]
     stuck = s.stick[active]
     held, free = np.flatnonzero(stuck), np.flatnonzero(~stuck)
