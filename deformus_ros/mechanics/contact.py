@@ -44,6 +44,10 @@ PENETRATION_TOLERANCE_M = 1e-7
 # Per stage. Re-projecting onto the curved fillet converges linearly, about four iterations per decade of the
 # tolerance; the hard-case tests take 20-40.
 MAX_ACTIVE_SET_ITERATIONS = 100
+# The friction stage's slip directions converge linearly too, slowly where the whole contact slips (a
+# sideways slide: a factor of about 0.8 an iteration, 150-250 iterations, 0.2-0.4 s; stick-slip frames take
+# 15-40).
+MAX_FRICTION_ITERATIONS = 300
 # Beyond this fraction of the phantom's depth a small-strain model is meaningless: refused with an error.
 MAX_INDENTATION_FRACTION = 0.25
 # Top-surface nodes up to this far below the probe's lower surface (along the beam) may be drawn into
@@ -289,7 +293,8 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
     x = tile.points_m
     n_points = len(x)
     active, rows = None, None
-    for iteration in range(1, MAX_ACTIVE_SET_ITERATIONS + 1):
+    limit = MAX_ACTIVE_SET_ITERATIONS if friction is None else MAX_FRICTION_ITERATIONS
+    for iteration in range(1, limit + 1):
         if active is None or not np.array_equal(active, np.flatnonzero(s.active)):
             active = np.flatnonzero(s.active)
             dofs = (3 * active[:, None] + np.arange(3)).ravel()
@@ -306,6 +311,10 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
         changed = False
         force_scale = max(float(np.abs(s.normal_force).max()), 1e-300)
         pulling = s.active & (s.normal_force < -1e-10 * force_scale)
+        if friction is not None and iteration == 1:
+            # The first friction solve holds every contact node at its anchor, which may be far: its forces
+            # are a predictor, not a state, and a node they pull off need not be released.
+            pulling[:] = False
         if pulling.any():
             s.active &= ~pulling
             s.stick &= ~pulling
@@ -332,7 +341,7 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
             changed = True
         if not changed:
             return iteration, True
-    return MAX_ACTIVE_SET_ITERATIONS, False
+    return limit, False
 
 
 def _return_mapping(tile: ContactTile, s: _ActiveSet, friction: Friction, deformed: np.ndarray,
