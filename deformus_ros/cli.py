@@ -55,9 +55,7 @@ def cmd_check_scene(args) -> int:
         print(f"  {m.name:<16} {mech}, echogenicity {m.echogenicity:g}")
     print("inclusions:")
     for inc in scene.inclusions:
-        print(f"  {inc.name:<16} {inc.kind}, {inc.tissue}"
-              + (f" around {inc.inner_tissue}" if inc.inner_tissue else "")
-              + f", approx. volume {inclusion_volume_m3(scene, inc) * 1e9:.0f} mm^3")
+        print(f"  {inc.name:<16} {inc.describe()}, approx. volume {inc.volume_m3(box) * 1e9:.0f} mm^3")
     print(f"probe {probe.name}: {probe.n_elements} elements, pitch {probe.pitch_m * 1e3:g} mm, "
           f"fc {probe.center_frequency_hz / 1e6:g} MHz, bandwidth {probe.fractional_bandwidth * 100:g} %, "
           f"face {probe.face_length_m * 1e3:g} x {probe.face_width_m * 1e3:g} mm, "
@@ -73,24 +71,6 @@ def cmd_check_scene(args) -> int:
     print(f"expected scatterers in the field of view: {expected_count(scene, fov_volume):.0f} "
           f"({scene.scatterers.density_per_m3 * 1e-9:g} per mm^3, {acq.elevation_slab_m * 1e3:g} mm slab)")
     return 0
-
-
-def inclusion_volume_m3(scene, inclusion) -> float:
-    """Volume of an inclusion as written (a cylinder counted over its length inside the box, a layer over
-    the box's cross-section); overlaps with other inclusions are not subtracted."""
-    import math
-
-    import numpy as np
-    box = scene.box
-    if inclusion.kind in ("cylinder", "hollow_cylinder"):
-        # The box's extent along the (unit) axis bounds a cylinder that runs through the walls.
-        extent = float(np.abs(np.asarray(inclusion.axis)) @ (box.upper_m - box.lower_m))
-        return math.pi * inclusion.outer_radius_m ** 2 * min(inclusion.length_m, extent)
-    if inclusion.kind == "sphere":
-        return 4 / 3 * math.pi * inclusion.outer_radius_m ** 3
-    if inclusion.kind == "ellipsoid":
-        return 4 / 3 * math.pi * float(np.prod(inclusion.semi_axes_m))
-    return box.size_x_m * box.size_y_m * (inclusion.top_z_m - inclusion.bottom_z_m)
 
 
 def cmd_frame(args) -> int:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .markers import LUMEN_RGBA, PROBE_RGBA, WALL_RGBA, deformed_vessel_rings, probe_body_centre
+from .markers import LUMEN_RGBA, PROBE_RGBA, WALL_RGBA, deformed_inclusion_outlines, probe_body_centre
 from .pose import quaternion_from_rotation
 from .recording import probe_wrench
 
@@ -76,7 +76,7 @@ class LiveView:
                                scale_invariant=False,
                                points=[Point3(x=float(a), y=float(b), z=float(c)) for a, b, c in points],
                                color=Color(**dict(zip("rgba", WALL_RGBA if j == 0 else LUMEN_RGBA))))
-                 for _, j, points in deformed_vessel_rings(scene, frame)]
+                 for _, j, points in deformed_inclusion_outlines(scene, frame)]
         entity = SceneEntity(timestamp=t, frame_id=self.phantom_frame, id="deformus", cubes=[body], lines=lines)
         return SceneUpdate(entities=[entity])
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..paths import cache_dir
-from ..scene import Inclusion, Scene, tissue_labels
+from ..scene import Scene, tissue_labels
 
 MESH_FORMAT_VERSION = 3
 # (element size under the top surface, element size far from it), metres. The probe can touch the top
@@ -120,7 +120,7 @@ def _generate(scene: Scene, embed_circles_m, refine_half_extent_m, key: str) -> 
         gmsh.model.add(f"phantom-{key}")
         occ = gmsh.model.occ
         box_tag = occ.addBox(*lo, *(hi - lo))
-        tools = [(3, t) for inc in scene.inclusions for t in _inclusion_volumes(occ, inc, box)]
+        tools = [(3, t) for inc in scene.inclusions for t in inc.mesher_volumes(occ, box)]
         tools += [(2, occ.addDisk(cx, cy, 0.0, r, r)) for cx, cy, r in embed_circles_m]
         if tools:
             occ.fragment([(3, box_tag)], tools)
@@ -223,30 +223,6 @@ def _grade_from_top(field, refined_half_extent, lo, hi, h_fine: float, h_far: fl
 def _signed_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     a, b, c, d = (nodes[tets[:, k]] for k in range(4))
     return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6.0
-
-
-def _inclusion_volumes(occ, inc: Inclusion, box) -> list[int]:
-    """OCC volumes of one inclusion; fragmenting with the box makes them conforming. Pieces outside the box
-    (an infinite cylinder runs through the walls) are removed afterwards."""
-    centre = np.asarray(inc.center_m)
-    if inc.kind in ("cylinder", "hollow_cylinder"):
-        axis = np.asarray(inc.axis)
-        span = np.linalg.norm(box.upper_m - box.lower_m)
-        length = min(inc.length_m, 3 * span)
-        base = centre - axis * length / 2
-        radii = [inc.outer_radius_m] + ([inc.inner_radius_m] if inc.kind == "hollow_cylinder" else [])
-        return [occ.addCylinder(*base, *(axis * length), r) for r in radii]
-    if inc.kind == "sphere":
-        return [occ.addSphere(*centre, inc.outer_radius_m)]
-    if inc.kind == "ellipsoid":
-        tag = occ.addSphere(*centre, 1.0)
-        occ.dilate([(3, tag)], *centre, *inc.semi_axes_m)
-        return [tag]
-    if inc.kind == "layer":
-        lo, hi = box.lower_m, box.upper_m
-        return [occ.addBox(lo[0], lo[1], inc.bottom_z_m, hi[0] - lo[0], hi[1] - lo[1],
-                           inc.top_z_m - inc.bottom_z_m)]
-    raise AssertionError(inc.kind)
 
 
 def _remove_outside(gmsh, lo: np.ndarray, hi: np.ndarray) -> None:

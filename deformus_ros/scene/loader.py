@@ -1,301 +1,29 @@
-"""Stage A input: the scene file (geometry, materials, probe, acquisition, friction, effects, seed).
-
-Scene files are YAML in mm / kPa / MHz / degrees with the unit in every key name; everything is converted
-to SI once, here, into frozen dataclasses. Validation errors name the file, the key path, the value and what
-was expected, so a user can fix a scene without reading this code.
+"""Loading a scene file: YAML in mm / kPa / MHz / degrees with the unit in every key name, converted to SI
+once, here, into the dataclasses of `model.py` and the inclusion kinds. Validation errors name the file, the
+key path, the value and what was expected, so a user can fix a scene without reading this code.
 """
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 import math
 import re
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-import numba
 import numpy as np
 import yaml
 
-MM = 1e-3
-KPA = 1e3
-MHZ = 1e6
-MECHANICS_MODELS = ("auto", "linear", "neo_hookean")
-EFFECT_NAMES = ("deformation", "friction", "fov_expansion", "elevation", "attenuation", "compounding")
-EFFECT_VALUES = ("auto", "on", "off")
-PRESETS = ("reference", "fast", "preview")
-MESH_LEVELS = ("coarse", "default", "fine")
+from .inclusions import Cylinder, Ellipsoid, HollowCylinder, Inclusion, Layer, Sphere
+from .label_volume import AIR, LabelVolume, read_label_volume
+from .model import (EFFECT_NAMES, EFFECT_VALUES, KPA, MECHANICS_MODELS, MESH_LEVELS, MHZ, MM, PRESETS, Acquisition,
+                    Box, Coupling, Friction, Material, MechanicsModel, MeshSettings, Probe, Scatterers, Scene,
+                    SceneError, Transform)
+from .surface_mesh import SurfaceMesh, read_surface_mesh
+
+INCLUSION_KINDS = ("hollow_cylinder", "cylinder", "sphere", "ellipsoid", "layer", "surface_mesh")
 
 
-class SceneError(ValueError):
-    """A scene file, or an override of it, is invalid. The message names file, key path, value and what
-    was expected."""
-
-
-# --------------------------------------------------------------------------------------------- dataclasses
-@dataclass(frozen=True)
-class Material:
-    name: str
-    youngs_modulus_pa: float  # 0 for a void
-    poisson_ratio: float
-    echogenicity: float  # scatterer amplitude scale, 0 = anechoic
-    void: bool = False  # not meshed: a fluid-filled or empty cavity with no stiffness
-
-
-@dataclass(frozen=True)
-class Box:
-    """The phantom: x in [-size_x/2, size_x/2], y likewise, z in [-depth, 0] (top surface at z = 0)."""
-    size_x_m: float
-    size_y_m: float
-    depth_m: float
-
-    @property
-    def lower_m(self) -> np.ndarray:
-        return np.array([-self.size_x_m / 2, -self.size_y_m / 2, -self.depth_m])
-
-    @property
-    def upper_m(self) -> np.ndarray:
-        return np.array([self.size_x_m / 2, self.size_y_m / 2, 0.0])
-
-    def contains(self, points_m: np.ndarray) -> np.ndarray:
-        p = np.asarray(points_m)
-        return np.all((p >= self.lower_m) & (p <= self.upper_m), axis=-1)
-
-
-@dataclass(frozen=True)
-class Inclusion:
-    """One inclusion. `kind` is hollow_cylinder, cylinder, sphere, ellipsoid or layer.
-
-    Cylinders: `center_m` on the axis, unit `axis`, `length_m` (inf: through the whole box).
-    hollow_cylinder: `inner_radius_m` < `outer_radius_m`; `tissue` is the wall, `inner_tissue` the lumen.
-    sphere: `outer_radius_m`. ellipsoid: `semi_axes_m` along the phantom axes. layer: z in
-    [`bottom_z_m`, `top_z_m`].
-    """
-    kind: str
-    name: str
-    tissue: str
-    center_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    axis: tuple[float, float, float] = (0.0, 1.0, 0.0)
-    length_m: float = math.inf
-    outer_radius_m: float = 0.0
-    inner_radius_m: float = 0.0
-    inner_tissue: str = ""
-    semi_axes_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    top_z_m: float = 0.0
-    bottom_z_m: float = 0.0
-
-
-@dataclass(frozen=True)
-class Probe:
-    name: str
-    n_elements: int
-    pitch_m: float
-    element_width_m: float
-    center_frequency_hz: float
-    fractional_bandwidth: float  # -6 dB two-way, as a fraction of fc
-    element_height_m: float  # elevation aperture
-    elevation_focus_m: float
-    face_length_m: float  # along the array (probe x)
-    face_width_m: float  # elevation (probe y)
-    fillet_radius_m: float
-    body_height_m: float  # how far the rigid body extends up from the face (probe -z)
-    imaging_depth_m: float
-
-    @property
-    def element_x_m(self) -> np.ndarray:
-        """Element centres along probe x, symmetric about the face centre."""
-        return (np.arange(self.n_elements) - (self.n_elements - 1) / 2) * self.pitch_m
-
-
-@dataclass(frozen=True)
-class Acquisition:
-    n_plane_waves: int
-    steering_min_rad: float
-    steering_max_rad: float
-    dynamic_range_db: float
-    crop_x_m: tuple[float, float]  # lateral, probe frame
-    crop_z_m: tuple[float, float]  # depth from the probe face
-    pixel_size_m: float
-    speed_of_sound_m_s: float
-    sampling_factor: float  # fs = sampling_factor * fc
-    attenuation_db_cm_mhz: float
-    receive_f_number: float
-    elevation_slab_m: float  # full elevation thickness of scatterers the imaging uses
-    preset: str
-    gain_db: float = 0.0  # display gain over the calibrated reference level
-    tgc_depths_m: tuple[float, ...] = (0.0,)  # time-gain compensation: depths (increasing) ...
-    tgc_gains_db: tuple[float, ...] = (0.0,)  # ... and the gain there, linear in between, constant beyond
-    normalize_per_frame: bool = False  # display each frame against its own brightest pixel instead
-
-    @property
-    def steering_angles_rad(self) -> np.ndarray:
-        if self.n_plane_waves == 1:
-            return np.array([(self.steering_min_rad + self.steering_max_rad) / 2])
-        return np.linspace(self.steering_min_rad, self.steering_max_rad, self.n_plane_waves)
-
-    @property
-    def x_m(self) -> np.ndarray:
-        """Pixel-centre lateral positions (image columns), smallest x first."""
-        return _pixel_centres(self.crop_x_m, self.pixel_size_m)
-
-    @property
-    def z_m(self) -> np.ndarray:
-        """Pixel-centre depths (image rows), row 0 nearest the probe face."""
-        return _pixel_centres(self.crop_z_m, self.pixel_size_m)
-
-
-@dataclass(frozen=True)
-class Friction:
-    """Adams adhesion friction: tangential traction tau = tau0 + alpha * p, with memory of where the skin
-    stuck to the probe; a pose jump beyond `history_reset_m` between frames forgets it."""
-    tau0_pa: float
-    alpha: float
-    history_reset_m: float = 5e-3
-
-    @property
-    def frictionless(self) -> bool:
-        return self.tau0_pa == 0.0 and self.alpha == 0.0
-
-
-@dataclass(frozen=True)
-class Scatterers:
-    density_per_m3: float
-    cell_size_m: float
-
-
-@dataclass(frozen=True)
-class MeshSettings:
-    level: str  # coarse | default | fine
-    element_order: int  # 1 or 2; 2 for near-incompressible tissue
-
-
-@dataclass(frozen=True)
-class MechanicsModel:
-    """Which constitutive model the contact is solved with: `linear` (small strain), `neo_hookean` (large
-    strain), or `auto`: linear while the largest strain of a frame stays below `linear_strain_limit`."""
-    model: str = "auto"
-    linear_strain_limit: float = 0.2  # dimensionless (0.2 = 20 % strain)
-
-
-@dataclass(frozen=True)
-class Coupling:
-    """How the probe couples sound into the tissue: an element sends and receives only where the tissue
-    surface lies within the gel layer's thickness of the face (0: only where they touch)."""
-    gel_thickness_m: float = 1e-3
-
-
-@dataclass(frozen=True)
-class Transform:
-    """Rigid transform tracker -> phantom: p_phantom = R p_tracker + t."""
-    translation_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    rotation_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
-
-
-@dataclass(frozen=True)
-class Scene:
-    name: str
-    source: str  # the scene file's path, or "<dict>"
-    box: Box
-    background: str  # material name of the box
-    materials: tuple[Material, ...]  # label i <-> materials[i]
-    inclusions: tuple[Inclusion, ...]
-    probe: Probe
-    acquisition: Acquisition
-    friction: Friction
-    scatterers: Scatterers
-    mesh: MeshSettings
-    effects: dict = field(hash=False)  # effect name -> auto | on | off
-    tracker_to_phantom: Transform = Transform()
-    coupling: Coupling = Coupling()
-    mechanics: MechanicsModel = MechanicsModel()
-    seed: int = 0
-    resolved: str = field(default="", repr=False)  # canonical JSON of the resolved scene (for hashing)
-
-    @property
-    def content_hash(self) -> str:
-        return hashlib.sha256(self.resolved.encode()).hexdigest()[:16]
-
-    def section_hash(self, *sections: str) -> str:
-        """Hash of some top-level sections only (e.g. the mesh cache depends on geometry, not on imaging)."""
-        raw = json.loads(self.resolved)
-        return hashlib.sha256(json.dumps({s: raw.get(s) for s in sections}, sort_keys=True).encode()
-                              ).hexdigest()[:16]
-
-    def label_of(self, material_name: str) -> int:
-        return [m.name for m in self.materials].index(material_name)
-
-    @property
-    def echogenicity_by_label(self) -> np.ndarray:
-        return np.array([m.echogenicity for m in self.materials])
-
-
-def _pixel_centres(span: tuple[float, float], step: float) -> np.ndarray:
-    n = max(1, int(round((span[1] - span[0]) / step)))
-    return span[0] + (np.arange(n) + 0.5) * (span[1] - span[0]) / n
-
-
-# --------------------------------------------------------------------------------------------- labels
-_KIND_CODES = {"cylinder": 0, "hollow_cylinder": 1, "sphere": 2, "ellipsoid": 3, "layer": 4}
-
-
-def tissue_labels(scene: Scene, points_m: np.ndarray) -> np.ndarray:
-    """Label (index into scene.materials) of the tissue at each point (N x 3, phantom frame, metres).
-
-    Inclusions are painted in file order over the background, so a later inclusion overrides an earlier
-    one where they overlap. Points outside the box get -1.
-    """
-    p = np.ascontiguousarray(np.asarray(points_m, dtype=float).reshape(-1, 3))
-    return _labels_kernel(p, _inclusion_table(scene), scene.label_of(scene.background),
-                          scene.box.lower_m, scene.box.upper_m)
-
-
-def _inclusion_table(scene: Scene) -> np.ndarray:
-    """One row per inclusion: kind, centre, axis, half length, radii, semi-axes, layer z range, labels."""
-    rows = []
-    for inc in scene.inclusions:
-        rows.append([_KIND_CODES[inc.kind], *inc.center_m, *inc.axis, inc.length_m / 2, inc.outer_radius_m,
-                     inc.inner_radius_m, *(inc.semi_axes_m if inc.kind == "ellipsoid" else (1.0, 1.0, 1.0)),
-                     inc.top_z_m, inc.bottom_z_m, scene.label_of(inc.tissue),
-                     scene.label_of(inc.inner_tissue) if inc.inner_tissue else -1])
-    return np.array(rows, dtype=float).reshape(-1, 17)
-
-
-@numba.njit(cache=True, parallel=True)
-def _labels_kernel(points, table, background, box_lower, box_upper):
-    labels = np.empty(len(points), dtype=np.int32)
-    for n in numba.prange(len(points)):
-        x, y, z = points[n, 0], points[n, 1], points[n, 2]
-        if (x < box_lower[0] or x > box_upper[0] or y < box_lower[1] or y > box_upper[1]
-                or z < box_lower[2] or z > box_upper[2]):
-            labels[n] = -1
-            continue
-        label = background
-        for row in table:
-            kind = int(row[0])
-            dx, dy, dz = x - row[1], y - row[2], z - row[3]
-            if kind <= 1:
-                along = dx * row[4] + dy * row[5] + dz * row[6]
-                rx, ry, rz = dx - along * row[4], dy - along * row[5], dz - along * row[6]
-                radial2 = rx * rx + ry * ry + rz * rz
-                if abs(along) <= row[7] and radial2 < row[8] * row[8]:
-                    label = int(row[15])
-                    if kind == 1 and radial2 < row[9] * row[9]:
-                        label = int(row[16])
-            elif kind == 2:
-                if dx * dx + dy * dy + dz * dz < row[8] * row[8]:
-                    label = int(row[15])
-            elif kind == 3:
-                if (dx / row[10]) ** 2 + (dy / row[11]) ** 2 + (dz / row[12]) ** 2 < 1.0:
-                    label = int(row[15])
-            elif row[14] <= z <= row[13]:
-                label = int(row[15])
-        labels[n] = label
-    return labels
-
-
-# --------------------------------------------------------------------------------------------- loading
 def load_scene(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scene:
     """Load, resolve (probe file relative to the scene file), apply `key.path=value` overrides, validate."""
     path = Path(path)
@@ -451,19 +179,29 @@ def scene_from_dict(raw: dict, source: str = "<dict>") -> Scene:
         return reader.get(key, "str", check=lambda v: v in material_names,
                           expected=f"one of the materials {material_names}")
 
+    base_dir = Path(source).parent if source != "<dict>" else Path.cwd()
     ph = _Reader(top.get("phantom", "section"), "phantom", source)
-    box = Box(ph.get("size_x_mm", "float", check=_positive, expected="> 0 mm") * MM,
-              ph.get("size_y_mm", "float", check=_positive, expected="> 0 mm") * MM,
-              ph.get("depth_mm", "float", check=_positive, expected="> 0 mm") * MM)
-    background = tissue_name(ph, "tissue")
+    label_volume = None
+    if "label_volume" in ph.data:
+        label_volume = _read_label_volume(ph.get("label_volume", "section"), source, base_dir, material_names)
+        for key in ("size_x_mm", "size_y_mm", "depth_mm", "tissue"):
+            if key in ph.data:
+                raise SceneError(f"{source}: phantom.{key}: got {ph.data[key]!r} beside phantom.label_volume, "
+                                 "whose body sets the phantom's size and tissue: remove the key")
+        box, background = label_volume.box, ""
+    else:
+        box = Box(ph.get("size_x_mm", "float", check=_positive, expected="> 0 mm") * MM,
+                  ph.get("size_y_mm", "float", check=_positive, expected="> 0 mm") * MM,
+                  ph.get("depth_mm", "float", check=_positive, expected="> 0 mm") * MM)
+        background = tissue_name(ph, "tissue")
+        if next(m for m in materials if m.name == background).void:
+            raise SceneError(f"{source}: phantom.tissue: got {background!r}, expected a solid (non-void) material")
     ph.done()
-    if next(m for m in materials if m.name == background).void:
-        raise SceneError(f"{source}: phantom.tissue: got {background!r}, expected a solid (non-void) material")
 
     inclusions_raw = top.get("inclusions", "section", [])
     if not isinstance(inclusions_raw, list):
         top.fail("inclusions", inclusions_raw, "a list of inclusions")
-    inclusions = tuple(_read_inclusion(item, f"inclusions.{i}", source, box, tissue_name)
+    inclusions = tuple(_read_inclusion(item, f"inclusions.{i}", source, box, tissue_name, base_dir)
                        for i, item in enumerate(inclusions_raw))
 
     probe = _read_probe(top.get("probe", "section", expected="a probe file path or mapping"), source)
@@ -525,11 +263,36 @@ def scene_from_dict(raw: dict, source: str = "<dict>") -> Scene:
     mo.done()
     top.done()
 
+    # The files' contents are part of the scene: a changed segmentation must not reuse a cached mesh.
+    if label_volume is not None:
+        raw["phantom"]["label_volume"]["file_sha256"] = label_volume.sha256
+    for item, inclusion in zip(inclusions_raw, inclusions):
+        if isinstance(inclusion, SurfaceMesh):
+            item["file_sha256"] = inclusion.sha256
     return Scene(name=name, source=source, box=box, background=background, materials=materials,
                  inclusions=inclusions, probe=probe, acquisition=acquisition, friction=friction,
                  scatterers=scatterers, mesh=mesh, effects=effects, tracker_to_phantom=tracker, coupling=coupling,
                  mechanics=mechanics, seed=seed,
-                 resolved=json.dumps(raw, sort_keys=True, default=str))
+                 resolved=json.dumps(raw, sort_keys=True, default=str), label_volume=label_volume)
+
+
+def _read_label_volume(data: Any, source: str, base_dir: Path, material_names: list[str]) -> LabelVolume:
+    where = "phantom.label_volume"
+    r = _Reader(data, where, source)
+    path = base_dir / r.get("file", "str", expected="a NIfTI (.nii, .nii.gz) or .npy file, relative to the scene")
+    spacing = r.get("spacing_mm", "vec3", None, lambda v: v is None or min(v) > 0, "three voxel sizes > 0 mm")
+    labels = r.get("labels", "section", expected=f"a mapping of label value to a material or {AIR!r}")
+    r.done()
+    if not isinstance(labels, dict) or not labels:
+        r.fail(f"{where}.labels", labels, f"a mapping of label value to a material or {AIR!r}")
+    mapping = {}
+    for value, tissue in labels.items():
+        if isinstance(value, bool) or not (isinstance(value, int) or (isinstance(value, str) and value.isdigit())):
+            r.fail(f"{where}.labels", value, "integer label values")
+        if tissue != AIR and tissue not in material_names:
+            r.fail(f"{where}.labels.{value}", tissue, f"{AIR!r} or one of the materials {material_names}")
+        mapping[int(value)] = -1 if tissue == AIR else material_names.index(tissue)
+    return read_label_volume(path, where, source, mapping, spacing)
 
 
 def _read_materials(data: Any, source: str) -> tuple[Material, ...]:
@@ -552,54 +315,64 @@ def _read_materials(data: Any, source: str) -> tuple[Material, ...]:
     return tuple(out)
 
 
-def _read_inclusion(data: Any, where: str, source: str, box: Box, tissue_name) -> Inclusion:
+def _read_inclusion(data: Any, where: str, source: str, box: Box, tissue_name, base_dir: Path) -> Inclusion:
     r = _Reader(data, where, source)
-    kinds = ("hollow_cylinder", "cylinder", "sphere", "ellipsoid", "layer")
-    kind = r.get("type", "str", check=lambda v: v in kinds, expected=f"one of {kinds}")
+    kind = r.get("type", "str", check=lambda v: v in INCLUSION_KINDS, expected=f"one of {INCLUSION_KINDS}")
     name = r.get("name", "str", f"{kind}_{where.split('.')[-1]}")
     tissue = tissue_name(r, "tissue")
-    fields: dict[str, Any] = {}
     if kind == "layer":
         top = r.get("top_z_mm", "float", check=lambda v: -box.depth_m / MM <= v <= 0,
                     expected=f"in [{-box.depth_m / MM:g}, 0] mm") * MM
         bottom = r.get("bottom_z_mm", "float", check=lambda v: -box.depth_m / MM <= v < top / MM,
                        expected=f"in [{-box.depth_m / MM:g}, top_z_mm) mm") * MM
-        fields.update(top_z_m=top, bottom_z_m=bottom)
-    else:
-        center = np.array(r.get("center_mm", "vec3")) * MM
-        if not (np.all(center > box.lower_m) and np.all(center < box.upper_m)):
-            r.fail(f"{where}.center_mm", [float(v) for v in center / MM], "a point inside the phantom box "
-                   f"x, y in (+-{box.size_x_m / 2 / MM:g}, +-{box.size_y_m / 2 / MM:g}) mm, "
-                   f"z in ({-box.depth_m / MM:g}, 0) mm")
-        fields["center_m"] = tuple(center)
-        if kind in ("cylinder", "hollow_cylinder"):
-            axis = np.array(r.get("axis", "vec3", (0.0, 1.0, 0.0)))
-            if np.linalg.norm(axis) == 0:
-                r.fail(f"{where}.axis", list(axis), "a non-zero direction")
-            fields["axis"] = tuple(axis / np.linalg.norm(axis))
-            fields["length_m"] = r.get("length_mm", "float", math.inf, _positive, "> 0 mm") * MM
-            outer = r.get("outer_diameter_mm", "float", check=_positive, expected="> 0 mm") * MM / 2
-            fields["outer_radius_m"] = outer
-            if kind == "hollow_cylinder":
-                inner = r.get("inner_diameter_mm", "float", check=_positive,
-                              expected="> 0 mm and < outer_diameter_mm") * MM / 2
-                if inner >= outer:
-                    r.fail(f"{where}.inner_diameter_mm", inner * 2 / MM,
-                           f"less than outer_diameter_mm ({outer * 2 / MM:g})")
-                fields["inner_radius_m"] = inner
-                fields["inner_tissue"] = tissue_name(r, "lumen_tissue")
-            _check_cross_section_inside(r, where, center, np.asarray(fields["axis"]), outer, box)
-        elif kind == "sphere":
-            radius = r.get("diameter_mm", "float", check=_positive, expected="> 0 mm") * MM / 2
-            fields["outer_radius_m"] = radius
-            _check_extent_inside(r, where, center, np.full(3, radius), box)
+        r.done()
+        return Layer(name, tissue, top, bottom)
+    if kind == "surface_mesh":
+        path = base_dir / r.get("file", "str", expected="a closed surface mesh file, relative to the scene")
+        unit = r.get("file_unit_mm", "float", 1.0, _positive, "> 0 mm (the length of one file unit)")
+        translation = np.array(r.get("translation_mm", "vec3", (0.0, 0.0, 0.0))) * MM
+        r.done()
+        vertices, triangles, digest = read_surface_mesh(path, where, source, unit * MM)
+        vertices = vertices + translation
+        lower, upper = vertices.min(axis=0), vertices.max(axis=0)
+        if np.any(lower < box.lower_m) or np.any(upper > box.upper_m):
+            r.fail(where, f"{str(path)!r} spans {_mm(lower)}..{_mm(upper)} mm", "a surface inside the phantom box "
+                   f"{_mm(box.lower_m)}..{_mm(box.upper_m)} mm")
+        return SurfaceMesh(name, tissue, str(path), vertices, triangles, digest)
+    center = np.array(r.get("center_mm", "vec3")) * MM
+    if not (np.all(center > box.lower_m) and np.all(center < box.upper_m)):
+        r.fail(f"{where}.center_mm", [float(v) for v in center / MM], "a point inside the phantom box "
+               f"x, y in (+-{box.size_x_m / 2 / MM:g}, +-{box.size_y_m / 2 / MM:g}) mm, "
+               f"z in ({-box.depth_m / MM:g}, 0) mm")
+    centre = tuple(float(v) for v in center)
+    if kind in ("cylinder", "hollow_cylinder"):
+        axis = np.array(r.get("axis", "vec3", (0.0, 1.0, 0.0)))
+        if np.linalg.norm(axis) == 0:
+            r.fail(f"{where}.axis", list(axis), "a non-zero direction")
+        axis = tuple(float(v) for v in axis / np.linalg.norm(axis))
+        length = r.get("length_mm", "float", math.inf, _positive, "> 0 mm") * MM
+        outer = r.get("outer_diameter_mm", "float", check=_positive, expected="> 0 mm") * MM / 2
+        if kind == "hollow_cylinder":
+            inner = r.get("inner_diameter_mm", "float", check=_positive,
+                          expected="> 0 mm and < outer_diameter_mm") * MM / 2
+            if inner >= outer:
+                r.fail(f"{where}.inner_diameter_mm", inner * 2 / MM,
+                       f"less than outer_diameter_mm ({outer * 2 / MM:g})")
+            inclusion = HollowCylinder(name, tissue, centre, axis, length, outer, inner, tissue_name(r, "lumen_tissue"))
         else:
-            semi = np.array(r.get("semi_axes_mm", "vec3", check=lambda v: min(v) > 0,
-                                  expected="three semi-axes > 0 mm")) * MM
-            fields["semi_axes_m"] = tuple(semi)
-            _check_extent_inside(r, where, center, semi, box)
+            inclusion = Cylinder(name, tissue, centre, axis, length, outer)
+        _check_cross_section_inside(r, where, center, np.asarray(axis), outer, box)
+    elif kind == "sphere":
+        radius = r.get("diameter_mm", "float", check=_positive, expected="> 0 mm") * MM / 2
+        _check_extent_inside(r, where, center, np.full(3, radius), box)
+        inclusion = Sphere(name, tissue, centre, radius)
+    else:
+        semi = np.array(r.get("semi_axes_mm", "vec3", check=lambda v: min(v) > 0,
+                              expected="three semi-axes > 0 mm")) * MM
+        _check_extent_inside(r, where, center, semi, box)
+        inclusion = Ellipsoid(name, tissue, centre, tuple(float(v) for v in semi))
     r.done()
-    return Inclusion(kind=kind, name=name, tissue=tissue, **fields)
+    return inclusion
 
 
 def _mm(v_m) -> list[float]:
