@@ -3,7 +3,8 @@ from pathlib import Path
 from setuptools import find_packages, setup
 
 package_name = "deformus_ros"
-config_files = [str(p) for p in Path("config").rglob("*.yaml")]
+# Scene files and the label volumes they load.
+config_files = [str(p) for pattern in ("*.yaml", "*.nii.gz") for p in Path("config").rglob(pattern)]
 data_files = [
     ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
     ("share/" + package_name, ["package.xml"]),

@@ -63,6 +63,8 @@ def fetch_box(scene: Scene, pose: Pose, lower_probe_m, upper_probe_m, seed: int 
         scene.scatterers.density_per_m3 * h**3, pose.position_m, np.ascontiguousarray(pose.rotation),
         lower, upper, scene.box.lower_m, scene.box.upper_m)
     labels = tissue_labels(scene, positions)
+    tissue = labels >= 0  # a segmented body has air inside its box
+    positions, normal_draws, labels = positions[tissue], normal_draws[tissue], labels[tissue]
     amplitudes = normal_draws * scene.echogenicity_by_label[labels]
     return ScattererSet(positions, amplitudes, labels)
 

@@ -38,7 +38,7 @@ class Mechanics:
     point_dofs: np.ndarray  # (P, 3) global DOF of each point's x, y, z displacement
     stiffness: sp.csr_matrix  # full K (reactions at the support need the fixed rows)
     fixed_dofs: np.ndarray
-    top_points: np.ndarray  # (T,) points on the undeformed top surface z = 0
+    top_points: np.ndarray  # (T,) points on the undeformed skin (the top surface z = 0 of a box)
     top_nodal_area_m2: np.ndarray  # (T,) top-surface area each top point carries (contact area)
     top_load_area_m2: np.ndarray  # (T,) nodal force per unit uniform traction (P1: the area; P2: 0 at vertices)
     seconds: dict  # precompute timings (from the run that built the cache)
@@ -167,8 +167,8 @@ def _build(scene: Scene, tet_mesh: TetMesh, bottom_support: str, key: str, use_c
         points, element_points, point_dofs = mesh.p.T.copy(), t.copy(), basis.nodal_dofs.T.copy()
 
     fixed_dofs = _support_dofs(points, point_dofs, scene.box, bottom_support)
-    top = np.flatnonzero(points[:, 2] == 0.0)
-    area, load_area = _top_areas(mesh, points, order)
+    area, load_area = _top_areas(mesh, points, order, scene.skin.on_skin(mesh.p.T))
+    top = np.flatnonzero(area > 0)  # every point of a skin facet carries some of its area
     return Mechanics(key=key, mesh=tet_mesh, order=order, points_m=points, element_points=element_points,
                      point_dofs=point_dofs, stiffness=stiffness, fixed_dofs=fixed_dofs, top_points=top,
                      top_nodal_area_m2=area[top], top_load_area_m2=load_area[top], seconds=seconds,
@@ -188,15 +188,16 @@ def _support_dofs(points, point_dofs, box, bottom_support: str) -> np.ndarray:
     return np.unique(np.concatenate(dofs))
 
 
-def _top_areas(mesh, points: np.ndarray, order: int) -> tuple[np.ndarray, np.ndarray]:
+def _top_areas(mesh, points: np.ndarray, order: int, on_skin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per point: the top-surface area it carries, and the nodal force a unit uniform traction puts on it.
+    The top surface is the boundary facets whose vertices all lie on the skin (`on_skin`, per vertex).
 
     P1: both are a third of each adjacent triangle. P2: the carried area comes from the triangle split at its
     edge midpoints (vertex A/12, midpoint A/4), while the consistent load of a uniform traction is 0 at the
     vertices and A/3 at each midpoint (the row sums of the 6-node triangle's mass matrix), so pressure =
     force / load area holds at every node that carries load."""
     facets = mesh.facets[:, mesh.boundary_facets()]
-    facets = facets[:, np.all(points[facets, 2] == 0.0, axis=0)]
+    facets = facets[:, np.all(on_skin[facets], axis=0)]
     a, b, c = (points[facets[k]] for k in range(3))
     tri_area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
     area = np.zeros(len(points))

@@ -1,7 +1,9 @@
 """Stage A: the conforming tetrahedral mesh of the phantom (gmsh OCC), refined under the whole top surface.
 
 The box and its inclusions are fragmented into conforming volumes, so a 1 mm vessel wall is meshed as a
-wall rather than staircased. Each tetrahedron's material is the tissue at its centroid (`tissue_labels`);
+wall rather than staircased (each inclusion kind gives the mesher its volumes). A segmented body (a label
+volume) is meshed as its box and mapped onto its curved skin (`skin_mesh`); its tissues are then taken at
+the element centroids, not conforming. Each tetrahedron's material is the tissue at its centroid (`tissue_labels`);
 void tissues (a lumen) are not meshed. The result is cached on disk by the scene's geometry hash, so a
 second start reads a file instead of meshing.
 """
@@ -19,6 +21,7 @@ import numpy as np
 
 from ..paths import cache_dir
 from ..scene import Scene, tissue_labels
+from .skin_mesh import onto_skin, signed_volumes, skin_error_m, tet_gamma
 
 MESH_FORMAT_VERSION = 3
 # (element size under the top surface, element size far from it), metres. The probe can touch the top
@@ -45,11 +48,14 @@ class MeshQuality:
     size_near_top_m: float
     size_far_m: float
     seconds: float
+    # Largest distance between the mesh's skin and a curved skin between its nodes (0: the flat top is exact).
+    skin_error_m: float = 0.0
 
     def summary(self) -> str:
         return (f"{self.n_nodes} nodes, {self.n_tets} tets, gamma min {self.min_gamma:.3f} "
                 f"p1 {self.p01_gamma:.3f} median {self.median_gamma:.3f}, {self.n_poor} below 0.1, "
-                f"h {self.size_near_top_m * 1e3:g}/{self.size_far_m * 1e3:g} mm, {self.seconds:.1f} s")
+                f"h {self.size_near_top_m * 1e3:g}/{self.size_far_m * 1e3:g} mm, "
+                f"skin error {self.skin_error_m * 1e3:.3f} mm, {self.seconds:.1f} s")
 
 
 @dataclass(frozen=True)
@@ -83,6 +89,8 @@ def build_mesh(scene: Scene, *, embed_circles_m: tuple[tuple[float, float, float
     path = cache_dir() / f"mesh-{key}.npz"
     if use_cache and path.is_file():
         return _load(path, key)
+    if scene.label_volume is not None and (embed_circles_m or refine_half_extent_m is not None):
+        raise ValueError("embed_circles_m and refine_half_extent_m are for box phantoms, not a label volume")
     mesh = _generate(scene, embed_circles_m, refine_half_extent_m, key)
     if use_cache:
         _save(path, mesh)
@@ -120,7 +128,8 @@ def _generate(scene: Scene, embed_circles_m, refine_half_extent_m, key: str) -> 
         gmsh.model.add(f"phantom-{key}")
         occ = gmsh.model.occ
         box_tag = occ.addBox(*lo, *(hi - lo))
-        tools = [(3, t) for inc in scene.inclusions for t in inc.mesher_volumes(occ, box)]
+        on_skin = scene.label_volume is not None
+        tools = [] if on_skin else [(3, t) for inc in scene.inclusions for t in inc.mesher_volumes(occ, box)]
         tools += [(2, occ.addDisk(cx, cy, 0.0, r, r)) for cx, cy, r in embed_circles_m]
         if tools:
             occ.fragment([(3, box_tag)], tools)
@@ -154,22 +163,29 @@ def _generate(scene: Scene, embed_circles_m, refine_half_extent_m, key: str) -> 
     index_of[node_tags.astype(np.int64)] = np.arange(len(node_tags))
     nodes = np.asarray(coords).reshape(-1, 3)
     tets = index_of[np.asarray(tet_nodes, dtype=np.int64).reshape(-1, 4)]
+    skin_error = 0.0
+    if on_skin:
+        nodes[np.abs(nodes[:, 2]) <= TOP_TOLERANCE_M, 2] = 0.0
+        nodes = onto_skin(scene.skin, box, nodes)
+        gamma = tet_gamma(nodes, tets)
+        skin_error = skin_error_m(scene.skin, nodes, tets)
     labels = tissue_labels(scene, nodes[tets].mean(axis=1))
     solid = np.array([not scene.materials[label].void for label in labels]) & (labels >= 0)
     tets, labels, gamma = tets[solid], labels[solid], gamma[solid]
     used, tets = np.unique(tets, return_inverse=True)
     tets = tets.reshape(-1, 4)
     nodes = nodes[used]
-    nodes[np.abs(nodes[:, 2]) <= TOP_TOLERANCE_M, 2] = 0.0  # the top is exactly z = 0 (contact needs it)
+    if not on_skin:
+        nodes[np.abs(nodes[:, 2]) <= TOP_TOLERANCE_M, 2] = 0.0  # the top is exactly z = 0 (contact needs it)
 
-    volume = _signed_volumes(nodes, tets)
+    volume = signed_volumes(nodes, tets)
     flip = volume < 0
     tets[flip] = tets[flip][:, [0, 2, 1, 3]]
     quality = MeshQuality(
         n_nodes=len(nodes), n_tets=len(tets), min_gamma=float(gamma.min()),
         p01_gamma=float(np.percentile(gamma, 1)), median_gamma=float(np.median(gamma)),
         n_poor=int(np.count_nonzero(gamma < 0.1)), min_volume_m3=float(np.abs(volume).min()),
-        size_near_top_m=h_fine, size_far_m=h_far, seconds=time.perf_counter() - start)
+        size_near_top_m=h_fine, size_far_m=h_far, seconds=time.perf_counter() - start, skin_error_m=skin_error)
     return TetMesh(nodes, tets.astype(np.int64), labels.astype(np.int32), quality, key)
 
 
@@ -218,11 +234,6 @@ def _grade_from_top(field, refined_half_extent, lo, hi, h_fine: float, h_far: fl
     smallest = field.add("Min")
     field.setNumbers(smallest, "FieldsList", boxes)
     field.setAsBackgroundMesh(smallest)
-
-
-def _signed_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    a, b, c, d = (nodes[tets[:, k]] for k in range(4))
-    return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6.0
 
 
 def _remove_outside(gmsh, lo: np.ndarray, hi: np.ndarray) -> None:
