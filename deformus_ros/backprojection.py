@@ -1,5 +1,8 @@
 """Stage B: the rigid probe's geometry and the back-projection to the pose of first contact.
 
+The undeformed surface is the scene's skin (`Scene.skin`): the flat top of a box phantom, or a segmented
+body's curved skin; both give the distance along a beam to the surface (`beam_depth`) and its normal.
+
 The probe body is a rounded rectangular cuboid in the probe frame: x in +-face_length/2, y in
 +-face_width/2, z in [-body_height, 0] (the face at z = 0, the body above it), every edge and corner rounded
 with the fillet radius. Its lower surface, seen along the beam (+z), is a height field z = h(x, y): flat
@@ -8,12 +11,12 @@ field; `probe_signed_distance` is the exact distance to the same body.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .pose import Pose
-from .scene import Box, Probe
+from .scene import Probe
 
 # A probe whose beam is within this of horizontal cannot be moved back along it to first contact.
 MIN_BEAM_DOWNWARD = 1e-6
@@ -28,7 +31,8 @@ class BackProjection:
     reference_pose: Pose  # (P', R): moved back along the beam to first contact
     indentation_m: float  # |P - P'|; 0 when not in contact
     in_contact: bool
-    contact_point_m: np.ndarray  # first-contact point on the undeformed top surface (phantom frame)
+    contact_point_m: np.ndarray  # first-contact point on the undeformed skin (phantom frame)
+    surface_normal: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))  # skin's, there
 
     def rigid_displacement(self, points_m: np.ndarray) -> np.ndarray:
         """u(x) = P + R R'^T (x - P') - x for points x (N x 3) rigidly attached to the probe at P'."""
@@ -79,41 +83,41 @@ def lower_surface(probe: Probe, x_m: np.ndarray, y_m: np.ndarray):
     return height, normal, under
 
 
-def back_project(probe: Probe, box: Box, pose: Pose) -> BackProjection:
-    """Move the probe back along its beam until it only just touches the undeformed top surface z = 0
-    (restricted to the phantom's top face). Poses that do not reach the surface, point sideways or upwards,
-    or lie entirely beside the phantom give `in_contact=False`."""
+def back_project(probe: Probe, skin, pose: Pose) -> BackProjection:
+    """Move the probe back along its beam until it only just touches the undeformed skin (a `Box`: its flat
+    top face; or a label volume's `HeightFieldSkin`). Poses that do not reach the surface, point sideways or
+    upwards, or lie entirely beside the phantom give `in_contact=False`."""
     rotation = pose.rotation
     beam = rotation[:, 2]
     no_contact = BackProjection(pose, pose, 0.0, False, np.full(3, np.nan))
     if beam[2] > -MIN_BEAM_DOWNWARD:
         return no_contact
-    best = _deepest_point_unconstrained(probe, pose)
-    if not _on_top_face(box, best[1]):
-        best = _deepest_point_on_top_face(probe, box, pose)
+    best = _deepest_point_on_flat_skin(probe, pose) if getattr(skin, "flat", False) else None
+    if best is None or not np.isfinite(skin.height_at(best[1][:2])):
+        best = _deepest_point_by_search(probe, skin, pose)
         if best is None:
             return no_contact
     indentation, contact_point = best
     if not indentation > 0.0:
         return no_contact
     reference = Pose(pose.position_m - indentation * beam, rotation)
-    return BackProjection(pose, reference, float(indentation), True, contact_point)
+    return BackProjection(pose, reference, float(indentation), True, contact_point,
+                          skin.normal_at(contact_point[:2]))
 
 
-def _overlap(probe: Probe, pose: Pose, x_m: np.ndarray, y_m: np.ndarray):
-    """How far the probe must move back along the beam to clear the surface point under probe (x, y), and
-    that surface point (phantom frame). The point is where the beam line through the lower surface meets
-    the plane z = 0."""
-    rotation, position = pose.rotation, pose.position_m
+def _overlap(probe: Probe, skin, pose: Pose, x_m: np.ndarray, y_m: np.ndarray):
+    """How far the probe must move back along the beam to clear the skin under probe (x, y), and that
+    skin point (phantom frame): where the beam line through the lower surface meets the skin (-inf overlap
+    where it misses)."""
     height, _, under = lower_surface(probe, x_m, y_m)
-    # probe-frame depth of the plane z = 0 below (x, y): (R p + P)_z = 0
-    z_plane = (-position[2] - rotation[2, 0] * x_m - rotation[2, 1] * y_m) / rotation[2, 2]
-    overlap = np.where(under, height - z_plane, -np.inf)
-    surface_point = pose.to_phantom(np.stack([x_m, y_m, z_plane], axis=-1))
+    origins = pose.to_phantom(np.stack([x_m, y_m, np.zeros_like(x_m)], axis=-1))
+    depth = skin.beam_depth(origins, pose.rotation[:, 2])  # probe-frame z of the skin below (x, y)
+    overlap = np.where(under & np.isfinite(depth), height - depth, -np.inf)
+    surface_point = pose.to_phantom(np.stack([x_m, y_m, depth], axis=-1))
     return overlap, surface_point
 
 
-def _deepest_point_unconstrained(probe: Probe, pose: Pose):
+def _deepest_point_on_flat_skin(probe: Probe, pose: Pose):
     """The lower surface's point deepest below z = 0, in closed form: where the fillet's slope cancels
     the tilt of the plane (on the flat face when the probe is untilted: the face centre)."""
     rotation = pose.rotation
@@ -122,26 +126,23 @@ def _deepest_point_unconstrained(probe: Probe, pose: Pose):
     rho = r * slope / np.sqrt(1.0 + slope @ slope)
     core = np.array([probe.face_length_m / 2 - r, probe.face_width_m / 2 - r])
     xy = np.where(slope != 0.0, np.sign(slope) * (core + np.abs(rho)), 0.0)
-    overlap, point = _overlap(probe, pose, xy[:1], xy[1:])
-    return float(overlap[0]), point[0]
+    height, _, _ = lower_surface(probe, xy[:1], xy[1:])
+    # probe-frame depth of the plane z = 0 below (x, y): (R p + P)_z = 0
+    z_plane = (-pose.position_m[2] - rotation[2, 0] * xy[0] - rotation[2, 1] * xy[1]) / rotation[2, 2]
+    point = pose.to_phantom(np.array([[xy[0], xy[1], z_plane]]))[0]
+    return float(height[0] - z_plane), point
 
 
-def _on_top_face(box: Box, point_m: np.ndarray, slack: float = 0.0) -> bool:
-    return bool(abs(point_m[0]) <= box.size_x_m / 2 + slack and abs(point_m[1]) <= box.size_y_m / 2 + slack)
-
-
-def _deepest_point_on_top_face(probe: Probe, box: Box, pose: Pose):
-    """The deepest overlap over the part of the face that lies above the phantom's top face: a concave
-    function over a convex region, maximised on a grid that is refined around its best point."""
+def _deepest_point_by_search(probe: Probe, skin, pose: Pose):
+    """The deepest overlap over the part of the face that lies above the skin: on a grid that is refined
+    around its best point (the overlap is concave over the face for a flat or convex skin)."""
     half_x, half_y = probe.face_length_m / 2, probe.face_width_m / 2
     lo, hi = np.array([-half_x, -half_y]), np.array([half_x, half_y])
     counts = (201, 41)
     best = None
     for _ in range(40):
         gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], counts[0]), np.linspace(lo[1], hi[1], counts[1]))
-        overlap, points = _overlap(probe, pose, gx.ravel(), gy.ravel())
-        on_top = (np.abs(points[:, 0]) <= box.size_x_m / 2) & (np.abs(points[:, 1]) <= box.size_y_m / 2)
-        overlap = np.where(on_top, overlap, -np.inf)
+        overlap, points = _overlap(probe, skin, pose, gx.ravel(), gy.ravel())
         k = int(np.argmax(overlap))
         if not np.isfinite(overlap[k]):
             return best

@@ -27,19 +27,22 @@ def coupled_elements(scene: Scene, pose: Pose,
 
     `displacement_at(points)`: the tissue's displacement at reference points (NaN where there is no tissue),
     None when nothing deformed."""
-    probe, box = scene.probe, scene.box
+    probe = scene.probe
     beam = pose.rotation[:, 2]
     centres = pose.to_phantom(np.stack([probe.element_x_m, np.zeros(probe.n_elements),
                                         np.zeros(probe.n_elements)], axis=1))
     if beam[2] >= 0.0:  # looking up or along the skin: no surface ahead (the pipeline refuses such poses)
         return np.zeros(probe.n_elements, dtype=bool)
-    # Along the beam from each element to the undeformed top surface z = 0 (negative: the face is below it).
-    along = -centres[:, 2] / beam[2]
-    surface = centres + along[:, None] * beam
-    surface[:, 2] = 0.0
-    on_top = (np.abs(surface[:, 0]) <= box.size_x_m / 2) & (np.abs(surface[:, 1]) <= box.size_y_m / 2)
+    # Along the beam from each element to the undeformed skin (negative: the face is below it).
+    skin = scene.skin
+    along = skin.beam_depth(centres, beam)
+    on_top = np.isfinite(along)
+    along = np.where(on_top, along, np.inf)
+    surface = centres + np.where(on_top, along, 0.0)[:, None] * beam
+    surface[on_top, 2] = skin.height_at(surface[on_top, :2])  # exactly on it (a flat top: z = 0)
     if displacement_at is not None:
         # The skin there has moved by u; its distance from the face along the beam changes by u . beam.
-        along = along + displacement_at(surface) @ beam
+        # (A curved skin is sampled just inside the tissue: between its nodes the mesh's skin is a chord.)
+        along = along + displacement_at(surface + skin.sample_depth_m * beam) @ beam
     with np.errstate(invalid="ignore"):
         return on_top & (along <= scene.coupling.gel_thickness_m + CONTACT_TOLERANCE_M)

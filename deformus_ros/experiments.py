@@ -133,7 +133,7 @@ def friction_shift(simulator: Simulator, frictionless: Simulator, tilt_deg: floa
     centre = np.asarray(simulator.scene.inclusions[0].center_m)
     touching = tilted_pose_mm([centre[0] * 1e3, 0, 5], tilt_about_elevation_deg=tilt_deg)
     from .backprojection import back_project
-    reference = back_project(simulator.scene.probe, simulator.scene.box, touching).reference_pose
+    reference = back_project(simulator.scene.probe, simulator.scene.skin, touching).reference_pose
     pose = reference.moved_to(reference.position_m + reference.beam_direction * indentation_mm * 1e-3)
     ring = vessel_ring(simulator.scene)
     shifts = {}

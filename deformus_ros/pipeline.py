@@ -115,6 +115,11 @@ class Simulator:
         start = time.perf_counter()
         fetch_box(self.scene, Pose(np.zeros(3), np.diag([1.0, -1.0, -1.0])), np.full(3, -1e-3), np.full(3, 1e-3))
         seconds["jit_scatterers"] = time.perf_counter() - start
+        if not self.scene.skin.flat:  # a curved skin's ray search is compiled code too
+            from .backprojection import back_project
+            start = time.perf_counter()
+            back_project(self.scene.probe, self.scene.skin, Pose(np.zeros(3), np.diag([1.0, -1.0, -1.0])))
+            seconds["jit_skin"] = time.perf_counter() - start
         if deformation and self.scene.effects["deformation"] != "off":
             start = time.perf_counter()
             self.mechanics()
@@ -139,7 +144,7 @@ class Simulator:
         check_beam_into_tissue(pose)
         timer = _StageTimer()
         with timer("backprojection"):
-            projection = back_project(self.scene.probe, self.scene.box, pose)
+            projection = back_project(self.scene.probe, self.scene.skin, pose)
         effects = resolve_effects(self.scene, projection.in_contact)
         if not effects.deformation:
             return Deformation(pose, projection, effects, None, None, 0.0, np.zeros(3), timer.seconds)

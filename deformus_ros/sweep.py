@@ -34,7 +34,7 @@ def freehand_sweep(scene: Scene, length_mm: float = 50.0, step_mm: float = 1.0, 
         angles = rng.uniform(-orientation_jitter_deg, orientation_jitter_deg, size=3)
         depth_mm = indentation_mm * (1 + rng.uniform(-position_jitter, position_jitter))
         tilted = tilted_pose_mm([vessel_x * 1e3, y_mm, 0.0], angles[1], angles[0], angles[2])
-        touching = back_project(scene.probe, scene.box,
+        touching = back_project(scene.probe, scene.skin,
                                 tilted.moved_to(tilted.position_m + 0.01 * tilted.beam_direction)).reference_pose
         position = touching.position_m + depth_mm * 1e-3 * touching.beam_direction
         poses.append(StampedPose(int(round(k * frame_period_s * 1e9)), "phantom", tuple(position),

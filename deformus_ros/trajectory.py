@@ -160,7 +160,7 @@ def paper_indentation_sequence(scene: Scene, frames: int = 5, step_mm: float = 1
         jittered = tilted_pose_mm([0, 0, 0], tilt_deg + angles[1], angles[0], angles[2])
         # Push the probe well into the tissue along its beam; back-projection gives its first-contact pose.
         advanced = start + np.array([side, 0.0, 0.0]) * step_mm * 1e-3 * k * scale[0]
-        touching = back_project(scene.probe, scene.box,
+        touching = back_project(scene.probe, scene.skin,
                                 jittered.moved_to(advanced + jittered.beam_direction * 0.01)).reference_pose
         position = touching.position_m + touching.beam_direction * step_mm * 1e-3 * k * scale[1]
         poses.append(StampedPose(int(round(k * frame_period_s * 1e9)), "phantom", tuple(position),

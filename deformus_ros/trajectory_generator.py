@@ -287,7 +287,7 @@ def motion_poses(scene: Scene, motion: Motion, rotations: np.ndarray) -> list[Po
         target = np.array([motion.xy_m[i, 0], motion.xy_m[i, 1], 0.0])
         # Pushed well into the tissue along the beam, then moved back by stage B to first contact.
         pushed = Pose(target + rotation[:, 2] * 0.01, rotation)
-        touching = back_project(scene.probe, scene.box, pushed).reference_pose
+        touching = back_project(scene.probe, scene.skin, pushed).reference_pose
         poses.append(Pose(touching.position_m + rotation[:, 2] * motion.indentation_m[i], rotation))
     return poses
 

@@ -66,7 +66,7 @@ def run(quick: bool = False) -> dict:
                 warm = time.perf_counter() - start
                 frame_ms, field_ms, iterations = [], [], []
                 for pose in _poses():
-                    bp = back_project(scene.probe, scene.box, pose)
+                    bp = back_project(scene.probe, scene.skin, pose)
                     for _ in range(repeats):
                         start = time.perf_counter()
                         result = contact.solve_contact(mechanics, scene.probe, pose, bp, scene.friction)
@@ -77,7 +77,7 @@ def run(quick: bool = False) -> dict:
                     iterations.append(result.iterations)
                 pose = _poses()[1]
                 result = contact.solve_contact(mechanics, scene.probe, pose,
-                                               back_project(scene.probe, scene.box, pose), scene.friction)
+                                               back_project(scene.probe, scene.skin, pose), scene.friction)
                 vessel_u[level] = fields.displacement_at(mechanics, result.point_displacement_m,
                                                          _vessel_points(scene))
                 q = mechanics.mesh.quality

@@ -12,8 +12,9 @@ node pulls:
   projects along the beam would push a tilted probe's tissue sideways.) The first active set is the nodes
   the undeformed surface has inside the probe, projected along the beam.
 - Adhesion friction (Adams): tangential traction tau = tau0 + alpha p on every contact node, along the
-  probe's tangential motion. "Tangential" is in the plane of the undeformed top surface: the probe's motion
-  from the reference pose, minus its component along the surface normal z. A node whose tangential
+  probe's tangential motion. "Tangential" is in the tangent plane of the undeformed skin at the first-contact
+  point: the probe's motion from the reference pose, minus its component along the skin's normal there (z on
+  a flat top). A node whose tangential
   displacement along that direction would exceed the probe's sticks to it (u . d = probe's slide) and holds
   with whatever force that takes, up to tau; asking for more lets it slip again. The perpendicular
   tangential direction is frictionless. An untilted probe moves only along z, so it has no friction work.
@@ -148,7 +149,7 @@ def solve_contact(mechanics: Mechanics, probe: Probe, pose: Pose, back_projectio
                            "of the small-strain contact model")
     translation = back_projection.rigid_displacement(back_projection.contact_point_m[None])[0]
     return solve_indenter(mechanics, ProbeIndenter(probe, pose), translation,
-                          back_projection.indentation_m, friction)
+                          back_projection.indentation_m, friction, back_projection.surface_normal)
 
 
 def _phantom_depth(mechanics: Mechanics) -> float:
@@ -178,13 +179,14 @@ class _ActiveSet:
 
 
 def solve_indenter(mechanics: Mechanics, indenter, translation_m: np.ndarray, indentation_m: float,
-                   friction: Friction | None) -> ContactResult:
+                   friction: Friction | None, surface_normal=(0.0, 0.0, 1.0)) -> ContactResult:
     """The contact solve for any convex rigid indenter moving by `translation_m` from first contact, on the
     tile that covers the top-surface nodes it can reach.
 
     `indenter` needs `beam` (unit direction into the tissue), `project(points)`, `signed_distance(points)` and
     `closest(points)`
-    as `ProbeIndenter` has them (a validation test passes a flat punch).
+    as `ProbeIndenter` has them (a validation test passes a flat punch). `surface_normal`: the undeformed
+    skin's unit normal at first contact (friction acts in its tangent plane).
     """
     timings: dict[str, float] = {}
     top = mechanics.top_points_m
@@ -199,7 +201,7 @@ def solve_indenter(mechanics: Mechanics, indenter, translation_m: np.ndarray, in
         if prepared:
             timings["contact_prepare"] = timings.get("contact_prepare", 0.0) + time.perf_counter() - start
         result, top_gap = _solve_on_tile(mechanics, tile, indenter, translation_m, indentation_m, friction,
-                                         timings)
+                                         timings, np.asarray(surface_normal, dtype=float))
         penetrating = tile.outside & (top_gap < -PENETRATION_TOLERANCE_M)
         if not penetrating.any():
             return result
@@ -210,7 +212,7 @@ def solve_indenter(mechanics: Mechanics, indenter, translation_m: np.ndarray, in
 
 
 def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, translation_m, indentation_m,
-                   friction, timings) -> tuple[ContactResult, np.ndarray]:
+                   friction, timings, surface_normal) -> tuple[ContactResult, np.ndarray]:
     """The solve on one tile, and the signed distance of every deformed top-surface point to the probe."""
     start = time.perf_counter()
     x = tile.points_m
@@ -225,7 +227,7 @@ def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, translatio
     stages = ["contact"]
     timings["contact"] = time.perf_counter() - start
 
-    tangential = np.array([translation_m[0], translation_m[1], 0.0])
+    tangential = translation_m - (translation_m @ surface_normal) * surface_normal
     slide = float(np.linalg.norm(tangential))
     if (friction is not None and not friction.frictionless and converged
             and slide > 1e-9 * max(indentation_m, 1e-12)):

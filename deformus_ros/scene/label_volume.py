@@ -42,6 +42,10 @@ class HeightFieldSkin:
     spacing_m: tuple[float, float]
     half_extent_m: tuple[float, float]  # the footprint is |x| <= half_x, |y| <= half_y
     depth_m: float  # the body's bottom is z = -depth
+    flat = False
+    # Between its nodes the mesh's skin is a chord of this one (within `MeshQuality.skin_error_m`, ~0.01 mm
+    # where a probe touches): fields are sampled this far inside the tissue so that the point is in the mesh.
+    sample_depth_m = 0.2e-3
 
     def _grid(self):
         return (np.ascontiguousarray(self.heights_m), np.asarray(self.spacing_m, dtype=float),
@@ -49,8 +53,8 @@ class HeightFieldSkin:
 
     def height_at(self, xy_m: np.ndarray) -> np.ndarray:
         xy = np.asarray(xy_m, dtype=float)
-        flat = np.ascontiguousarray(xy.reshape(-1, 2))
-        return _heights(flat, *self._grid()).reshape(xy.shape[:-1])
+        pairs = np.ascontiguousarray(xy.reshape(-1, 2))
+        return _heights(pairs, *self._grid()).reshape(xy.shape[:-1])
 
     def normal_at(self, xy_m: np.ndarray) -> np.ndarray:
         xy = np.asarray(xy_m, dtype=float)

@@ -62,6 +62,8 @@ class Box:
 
     # The box is also the flat skin of a scene without a label volume: the same interface as
     # `label_volume.HeightFieldSkin` (back-projection, contact and coupling ask the scene's `skin`).
+    flat = True  # back-projection has a closed form for it
+    sample_depth_m = 0.0  # the mesh's top is exactly this surface: fields can be sampled on it
     def height_at(self, xy_m: np.ndarray) -> np.ndarray:
         """z (m) of the undeformed skin over phantom (x, y) (..., 2): 0 on the top face, NaN beside it."""
         xy = np.asarray(xy_m, dtype=float)
