@@ -7,9 +7,10 @@ allowed. The NIfTI affine is honoured: its voxel spacing, axis order and flips; 
 The skin is wherever tissue meets air above it. It is modelled as a height field over the x-y plane (a limb
 lying along y on its support, probed from above): every column of the body's x-y footprint holds tissue from
 the volume's bottom up to the skin, with air above. The skin height is found to sub-voxel accuracy as the 0.5
-level of the body indicator smoothed by a Gaussian of one voxel, smoothed again along the skin (two voxels)
+level of the body indicator smoothed by a Gaussian of one voxel, smoothed again along the skin (four voxels)
 to remove the terraces a binary volume leaves where the skin is nearly level, and interpolated bilinearly
-between column centres. The phantom frame puts the footprint's centre at x = y = 0 and the highest skin point at z = 0.
+between column centres. On a 40 mm radius cylinder at 0.5 mm voxels that skin is within 0.06 mm of the true
+one and its normal within 1.4 degrees. The phantom frame puts the footprint's centre at x = y = 0 and the highest skin point at z = 0.
 """
 from __future__ import annotations
 
@@ -28,8 +29,10 @@ NIFTI_SUFFIXES = (".nii", ".nii.gz")
 # Columns of a linear part with entries below this fraction of the column's largest count as zero.
 OBLIQUE_TOLERANCE = 1e-6
 SMOOTHING_VOXELS = 1.0  # Gaussian sigma of the body indicator whose 0.5 level is the skin
-SKIN_SMOOTHING_VOXELS = 2.0  # then of the skin heights along x and y
+SKIN_SMOOTHING_VOXELS = 4.0  # then of the skin heights along x and y
 BISECTION_STEPS = 48
+# Part of the scene's hash: a mesh cached for one skin extraction is not reused for another.
+SKIN_MODEL = f"height-field-v1-{SMOOTHING_VOXELS:g}-{SKIN_SMOOTHING_VOXELS:g}"
 # NIfTI spatial units; a file that does not say ("unknown") is taken to be in mm, as scanners write them.
 _NIFTI_UNIT_M = {"mm": 1e-3, "unknown": 1e-3, "meter": 1.0, "micron": 1e-6}
 
@@ -230,7 +233,7 @@ def _skin_heights(body: np.ndarray, dz: float) -> np.ndarray:
     upper = np.take_along_axis(smooth, last[:, :, None] + 1, axis=2)[:, :, 0].astype(float)
     fraction = np.clip((lower - 0.5) / np.maximum(lower - upper, 1e-12), 0.0, 1.0)
     # A skin nearly parallel to the voxel faces comes out in terraces of one voxel; smoothing the heights
-    # along the skin evens them out (on a 40 mm radius it moves the skin by ~0.01 mm).
+    # along the skin evens them out (on a 40 mm radius it moves the skin by ~0.05 mm).
     return gaussian_filter((last + 0.5 + fraction) * dz, SKIN_SMOOTHING_VOXELS, mode="nearest")
 
 

@@ -15,7 +15,7 @@ import numpy as np
 import yaml
 
 from .inclusions import Cylinder, Ellipsoid, HollowCylinder, Inclusion, Layer, Sphere
-from .label_volume import AIR, LabelVolume, read_label_volume
+from .label_volume import AIR, SKIN_MODEL, LabelVolume, read_label_volume
 from .model import (EFFECT_NAMES, EFFECT_VALUES, KPA, MECHANICS_MODELS, MESH_LEVELS, MHZ, MM, PRESETS, Acquisition,
                     Box, Coupling, Friction, Material, MechanicsModel, MeshSettings, Probe, Scatterers, Scene,
                     SceneError, Transform)
@@ -265,7 +265,7 @@ def scene_from_dict(raw: dict, source: str = "<dict>") -> Scene:
 
     # The files' contents are part of the scene: a changed segmentation must not reuse a cached mesh.
     if label_volume is not None:
-        raw["phantom"]["label_volume"]["file_sha256"] = label_volume.sha256
+        raw["phantom"]["label_volume"].update(file_sha256=label_volume.sha256, skin_model=SKIN_MODEL)
     for item, inclusion in zip(inclusions_raw, inclusions):
         if isinstance(inclusion, SurfaceMesh):
             item["file_sha256"] = inclusion.sha256
