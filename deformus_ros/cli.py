@@ -1,4 +1,4 @@
-"""The `deformus` command: check-scene, frame, simulate, demo, bench, node, replay, trajectories, dataset.
+"""The `deformus` command: check-scene, frame, simulate, demo, bench, node, replay, trajectories, dataset, anatomy.
 
 Exit status: 0 on success; 2 on invalid input (scene, pose, trajectory, recording), with the error on
 stderr - for `simulate` and `demo` also when any pose was refused (the others are still simulated and
@@ -43,12 +43,23 @@ def _load(args):
 
 
 def cmd_check_scene(args) -> int:
+    import numpy as np
+
     from .scatterers import expected_count
     scene = _load(args)
     box, probe, acq = scene.box, scene.probe, scene.acquisition
     print(f"scene {scene.name!r} ({scene.source}), content hash {scene.content_hash}, seed {scene.seed}")
-    print(f"phantom {box.size_x_m * 1e3:g} x {box.size_y_m * 1e3:g} x {box.depth_m * 1e3:g} mm of "
-          f"{scene.background}")
+    if scene.label_volume is None:
+        print(f"phantom {box.size_x_m * 1e3:g} x {box.size_y_m * 1e3:g} x {box.depth_m * 1e3:g} mm of "
+              f"{scene.background}")
+    else:
+        volume = scene.label_volume
+        lowest = float(np.nanmin(volume.skin.heights_m))
+        print(f"phantom from the label volume {volume.path}: {' x '.join(map(str, volume.labels.shape))} voxels of "
+              f"{' x '.join(f'{v * 1e3:g}' for v in volume.spacing_m)} mm, body {box.size_x_m * 1e3:g} x "
+              f"{box.size_y_m * 1e3:g} x {box.depth_m * 1e3:.4g} mm, skin from 0 down to {lowest * 1e3:.2f} mm")
+        for label, volume_m3 in volume.volume_by_label_m3().items():
+            print(f"  {scene.materials[label].name:<16} {volume_m3 * 1e9:.0f} mm^3")
     print("tissues:")
     for m in scene.materials:
         mech = "void (not meshed)" if m.void else f"E {m.youngs_modulus_pa / 1e3:g} kPa, nu {m.poisson_ratio:g}"
@@ -194,6 +205,19 @@ def _demo_sweep(args) -> int:
     return 2 if result.rejected else 0
 
 
+def cmd_anatomy(args) -> int:
+    from .anatomy import FOREARM_LABELS, forearm_labels, write_label_nifti
+    for name, value, low, high in (("--voxel-mm", args.voxel_mm, 0.05, 5), ("--length-mm", args.length_mm, 5, 500)):
+        if not low <= value <= high:
+            print(f"deformus anatomy: {name}: got {value:g}, expected a value in [{low:g}, {high:g}] mm", file=sys.stderr)
+            return EXIT_INVALID_INPUT
+    labels = forearm_labels(args.voxel_mm, args.length_mm)
+    path = write_label_nifti(args.out, labels, args.voxel_mm)
+    print(f"wrote {path}: {' x '.join(str(n) for n in labels.shape)} voxels of {args.voxel_mm:g} mm, labels "
+          + ", ".join(f"{v} {name}" for name, v in FOREARM_LABELS.items()))
+    return 0
+
+
 def cmd_bench(args) -> int:
     from .bench import run_bench
     return run_bench(quick=args.quick, out_dir=Path(args.out))
@@ -239,6 +263,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sweep", action="store_true",
                    help="instead: the freehand sweep along the vessel (50 mm at 3 mm), force and depth plotted")
     p.set_defaults(run=cmd_demo)
+
+    p = sub.add_parser("anatomy", help="write the sample forearm label volume (NIfTI) that forearm.yaml loads")
+    p.add_argument("kind", choices=("forearm",))
+    p.add_argument("--out", type=Path, required=True, help="output .nii or .nii.gz")
+    p.add_argument("--voxel-mm", type=float, default=0.5)
+    p.add_argument("--length-mm", type=float, default=60.0, help="extent along the arm")
+    p.set_defaults(run=cmd_anatomy)
 
     p = sub.add_parser("bench", help="what accuracy costs in time: tables and plots")
     p.add_argument("--quick", action="store_true", help="small sizes (minutes), as run in the test suite")

@@ -20,6 +20,8 @@ from .scene import Scene, tissue_labels
 # Poisson counts are drawn by inversion in chunks of this mean or less, so exp(-mean) never underflows.
 _POISSON_CHUNK_MEAN = 64.0
 _CELL_OFFSET = 1 << 31  # cell indices are shifted to non-negative before hashing
+# Acoustic shadow: the path to the skin is sampled at this step (well below a bone cortex's 2-3 mm).
+SHADOW_STEP_M = 0.5e-3
 
 
 @dataclass(frozen=True)
@@ -66,7 +68,28 @@ def fetch_box(scene: Scene, pose: Pose, lower_probe_m, upper_probe_m, seed: int 
     tissue = labels >= 0  # a segmented body has air inside its box
     positions, normal_draws, labels = positions[tissue], normal_draws[tissue], labels[tissue]
     amplitudes = normal_draws * scene.echogenicity_by_label[labels]
+    if any(m.shadowing for m in scene.materials):
+        amplitudes[acoustic_shadow(scene, positions, pose.rotation[:, 2])] = 0.0
     return ScattererSet(positions, amplitudes, labels)
+
+
+def acoustic_shadow(scene: Scene, positions_m: np.ndarray, beam: np.ndarray) -> np.ndarray:
+    """(N,) bool: whether the straight path from each point back along the beam to the skin crosses a
+    shadowing tissue (bone) beyond the point's own SHADOW_STEP_M: no sound gets there and back. Traced through
+    the undeformed tissue along the unsteered beam; refraction and the steered plane waves' slanted paths are
+    not modelled. A bone's own surface layer (one step) stays: its bright boundary."""
+    shadowing = np.array([m.shadowing for m in scene.materials])
+    shadowed = np.zeros(len(positions_m), dtype=bool)
+    active = np.arange(len(positions_m))
+    step = 0
+    while len(active):
+        step += 1
+        labels = tissue_labels(scene, positions_m[active] - (step * SHADOW_STEP_M) * np.asarray(beam))
+        outside = labels < 0  # left the body through the skin
+        hit = ~outside & shadowing[np.maximum(labels, 0)]
+        shadowed[active[hit]] = True
+        active = active[~outside & ~hit]
+    return shadowed
 
 
 def fetch_field_of_view(scene: Scene, pose: Pose, margin_m: float = 0.0, seed: int | None = None) -> ScattererSet:

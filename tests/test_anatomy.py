@@ -346,3 +346,32 @@ def test_forearm_scene_loads_with_cited_materials(scene_path):
     below_skin = np.array([0.5e-3, 3e-3, 10e-3, -0.5e-3])
     at = tissue_labels(scene, np.stack([np.zeros(4), np.zeros(4), dome[0] - below_skin], axis=1))
     assert [names[i] if i >= 0 else None for i in at] == ["skin", "fat", "muscle", None]
+
+
+def test_shipped_forearm_volume_is_what_the_generator_writes(scene_path, tmp_path):
+    from deformus_ros.anatomy import forearm_labels, write_label_nifti
+    made = write_label_nifti(tmp_path / "forearm.nii.gz", forearm_labels(), VOXEL_MM)
+    assert made.read_bytes() == (scene_path.parent / "forearm.nii.gz").read_bytes()
+
+
+def test_bone_is_bright_at_its_surface_and_silent_behind_it(base_raw):
+    from deformus_ros.scatterers import fetch_field_of_view
+    raw = copy.deepcopy(base_raw)
+    raw["materials"]["bone"] = {"youngs_modulus_kPa": 1.8e7, "poisson_ratio": 0.3, "echogenicity": 8.0,
+                                "shadowing": True}
+    raw["inclusions"] = [{"type": "sphere", "name": "bone", "center_mm": [0, 0, -10], "diameter_mm": 8,
+                          "tissue": "bone"}]
+    scene = scene_from_dict(raw)
+    seen = fetch_field_of_view(scene, tilted_pose_mm((0, 0, 0), 0))
+    p, echo = seen.positions_m, seen.amplitudes != 0
+    r_axis = np.hypot(p[:, 0], p[:, 1])
+    behind = (r_axis < 3e-3) & (p[:, 2] < -14.5e-3)  # below the sphere, within its shadow
+    beside = (r_axis > 4.5e-3)
+    bone = seen.labels == scene.label_of("bone")
+    assert behind.sum() > 100 and not echo[behind].any()
+    assert echo[beside].all()
+    # Only the bone's surface layer facing the probe echoes (0.5 mm of it).
+    surface = bone & echo
+    assert surface.sum() > 20
+    assert np.all(np.linalg.norm(p[surface] - [0, 0, -10e-3], axis=1) > 3.4e-3)
+    assert np.all(p[surface][:, 2] > -10e-3)

@@ -103,3 +103,34 @@ def test_exponent_numbers_without_a_dot_are_numbers(scene_path):
 def test_retired_reach_window_is_a_clear_error(scene_path):
     with pytest.raises(SceneError, match="mesh.reach_x_mm: no longer a setting"):
         load_scene(scene_path, ["mesh.reach_x_mm=25"])
+
+
+def test_each_inclusion_kind_is_one_object_with_lookup_geometry_volume_and_outlines(scene_path):
+    from deformus_ros.scene import Box, Ellipsoid, HollowCylinder, Layer, Sphere
+    scene = load_scene(scene_path, ["inclusions=[{type: hollow_cylinder, name: v, center_mm: [0, 0, -12], "
+                                    "outer_diameter_mm: 6, inner_diameter_mm: 4, tissue: vessel_wall, "
+                                    "lumen_tissue: lumen}, {type: sphere, center_mm: [10, 0, -20], diameter_mm: 4, "
+                                    "tissue: vessel_wall}, {type: ellipsoid, center_mm: [-10, 0, -20], "
+                                    "semi_axes_mm: [2, 3, 4], tissue: vessel_wall}, {type: layer, top_z_mm: -50, "
+                                    "bottom_z_mm: -60, tissue: vessel_wall}]"])
+    kinds = [type(inc) for inc in scene.inclusions]
+    assert kinds == [HollowCylinder, Sphere, Ellipsoid, Layer]
+    assert [inc.kind for inc in scene.inclusions] == ["hollow_cylinder", "sphere", "ellipsoid", "layer"]
+    box = scene.box
+    assert isinstance(box, Box)
+    volumes = [inc.volume_m3(box) for inc in scene.inclusions]
+    assert volumes == pytest.approx([np.pi * 9e-6 * 0.06, 4 / 3 * np.pi * 8e-9, 4 / 3 * np.pi * 24e-9,
+                                     0.06 * 0.06 * 0.01])
+    outlines = scene.inclusions[0].outlines(box, np.zeros(3))
+    assert len(outlines) == 2  # wall and lumen rings
+    assert np.hypot(outlines[1][:, 0], outlines[1][:, 2] + 12e-3) == pytest.approx(2e-3)
+    assert scene.inclusions[3].outlines(box, np.zeros(3)) == []
+    labels = tissue_labels(scene, np.array([[10e-3, 0, -20e-3], [-10e-3, 0, -23.5e-3], [0, 0, -55e-3]]))
+    assert [scene.materials[i].name for i in labels] == ["vessel_wall"] * 3
+
+
+def test_check_scene_describes_a_label_volume(scene_path):
+    ok = subprocess.run([sys.executable, "-m", "deformus_ros.cli", "check-scene",
+                         str(scene_path.parent / "forearm.yaml")], capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr
+    assert "label volume" in ok.stdout and "cortical_bone" in ok.stdout and "skin from 0 down to" in ok.stdout

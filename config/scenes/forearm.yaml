@@ -24,10 +24,11 @@ materials:
   # Superficial vein: collapses under the probe (the compression test): a void.
   vein: {void: true, echogenicity: 0.0}
   # Cortical bone: E 17-20 GPa (Reilly & Burstein 1975, J Biomech 8:393), nu 0.3; its surface is a strong
-  # reflector (acoustic impedance ~7 MRayl against ~1.6 for soft tissue): a bright boundary.
-  cortical_bone: {youngs_modulus_kPa: 1.8e7, poisson_ratio: 0.3, echogenicity: 8.0}
+  # reflector (acoustic impedance ~7 MRayl against ~1.6 for soft tissue): a bright boundary, and nothing
+  # behind it echoes (shadowing: tissue beyond it along the beam is silent).
+  cortical_bone: {youngs_modulus_kPa: 1.8e7, poisson_ratio: 0.3, echogenicity: 8.0, shadowing: true}
   # Medullary canal: enclosed by the cortex, carried as stiff as it; sound does not reach it (anechoic).
-  bone_marrow: {youngs_modulus_kPa: 1.8e7, poisson_ratio: 0.3, echogenicity: 0.0}
+  bone_marrow: {youngs_modulus_kPa: 1.8e7, poisson_ratio: 0.3, echogenicity: 0.0, shadowing: true}
 scatterers:
   density_per_mm3: 20
   cell_size_mm: 1.0

@@ -201,7 +201,7 @@ def solve_indenter(mechanics: Mechanics, indenter, translation_m: np.ndarray, in
         if prepared:
             timings["contact_prepare"] = timings.get("contact_prepare", 0.0) + time.perf_counter() - start
         result, top_gap = _solve_on_tile(mechanics, tile, indenter, translation_m, indentation_m, friction,
-                                         timings, np.asarray(surface_normal, dtype=float))
+                                         timings, surface_normal)
         penetrating = tile.outside & (top_gap < -PENETRATION_TOLERANCE_M)
         if not penetrating.any():
             return result
@@ -212,7 +212,7 @@ def solve_indenter(mechanics: Mechanics, indenter, translation_m: np.ndarray, in
 
 
 def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, translation_m, indentation_m,
-                   friction, timings, surface_normal) -> tuple[ContactResult, np.ndarray]:
+                   friction, timings, surface_normal=(0.0, 0.0, 1.0)) -> tuple[ContactResult, np.ndarray]:
     """The solve on one tile, and the signed distance of every deformed top-surface point to the probe."""
     start = time.perf_counter()
     x = tile.points_m
@@ -227,6 +227,7 @@ def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, translatio
     stages = ["contact"]
     timings["contact"] = time.perf_counter() - start
 
+    surface_normal = np.asarray(surface_normal, dtype=float)
     tangential = translation_m - (translation_m @ surface_normal) * surface_normal
     slide = float(np.linalg.norm(tangential))
     if (friction is not None and not friction.frictionless and converged

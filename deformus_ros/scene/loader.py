@@ -310,8 +310,9 @@ def _read_materials(data: Any, source: str) -> tuple[Material, ...]:
             nu = r.get("poisson_ratio", "float", check=lambda v: -1 < v < 0.5,
                        expected="a Poisson ratio in (-1, 0.5); 0.5 is incompressible and cannot be solved")
         echo = r.get("echogenicity", "float", 1.0, lambda v: v >= 0, ">= 0 (0 = anechoic)")
+        shadowing = r.get("shadowing", "bool", False)
         r.done()
-        out.append(Material(str(name), e_pa, nu, echo, void))
+        out.append(Material(str(name), e_pa, nu, echo, void, shadowing))
     return tuple(out)
 
 

@@ -39,6 +39,8 @@ class Material:
     poisson_ratio: float
     echogenicity: float  # scatterer amplitude scale, 0 = anechoic
     void: bool = False  # not meshed: a fluid-filled or empty cavity with no stiffness
+    # Sound does not pass it (bone: it reflects nearly all of it): tissue beyond it along the beam is silent.
+    shadowing: bool = False
 
 
 @dataclass(frozen=True)
