@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from . import PAPER_TABLE_1, median_seconds
+from .anatomy import anatomy
 from ..experiments import SPECKLE_REGION_M
 from .effects import warm_frames
 from ..imaging import simulate_image, warm_up
@@ -242,7 +243,8 @@ SECTIONS = [("Scatterer map", scatterer_map), ("End-to-end frames", end_to_end),
             ("Plane waves", plane_waves), ("FEM mesh level", mesh_levels), ("Effects", effects),
             ("Paper Table 2: uniformity", paper_table_2), ("Paper Fig. 2: vessel under indentation", paper_fig_2),
             ("Paper Fig. 3: elevational coherence", paper_fig_3), ("Paper Fig. 4: friction", paper_fig_4),
-            ("Sweep: contact anywhere", sweep), ("Node latency", latency), ("Dataset on Ray", dataset_throughput)]
+            ("Sweep: contact anywhere", sweep), ("Node latency", latency), ("Dataset on Ray", dataset_throughput),
+            ("Anatomy: label volume against the box", anatomy)]
 
 
 def plot_tradeoffs(results: dict, path) -> None:
