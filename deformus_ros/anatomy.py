@@ -1,13 +1,13 @@
 """Sample anatomy made here (no data can be downloaded): a forearm cross-section as a NIfTI label volume.
 
-The limb lies along y with its volar side up (+z, where the probe is), resting on its support: the cross-section
-is the upper half of an ellipse over a block down to the support, a shape the curved-skin model (a height field
-over x-y) can mesh. The volume stops short of the limb's sides, where the skin turns vertical: at |x| = 27 mm it
-slopes at 46 degrees, and there the mechanics' traction-free side faces cut the limb, as a box phantom's do. Layers follow the skin at fixed depths (a Euclidean distance transform from the air):
-skin, subcutaneous fat, then muscle; two bones (radius and ulna: a cortical shell round a medullary canal), a
-radial artery and a superficial vein. The dome flattens a little along y (its width stays, so the footprint
-is a rectangle). Everything is a pure function of the
-arguments, so the file is bit-identical wherever it is made.
+The limb lies along y with its volar side up (+z, where the probe is), resting on its support: the
+cross-section is the upper half of an ellipse over a block down to the support, a shape the curved-skin model
+(a height field over x-y) can mesh. The volume stops short of the limb's sides, where the skin turns vertical:
+at |x| = 27 mm it slopes at 46 degrees, and there the mechanics' traction-free side faces cut the limb, as a
+box phantom's do. Layers follow the skin at fixed depths (a Euclidean distance transform from the air): skin,
+subcutaneous fat, then muscle; two bones (radius and ulna: a cortical shell round a medullary canal), a radial
+artery and a superficial vein. The dome flattens a little along y (its width stays, so the footprint is a
+rectangle). Everything is a pure function of the arguments, so the file is bit-identical wherever it is made.
 """
 from __future__ import annotations
 

@@ -209,7 +209,8 @@ def cmd_anatomy(args) -> int:
     from .anatomy import FOREARM_LABELS, forearm_labels, write_label_nifti
     for name, value, low, high in (("--voxel-mm", args.voxel_mm, 0.05, 5), ("--length-mm", args.length_mm, 5, 500)):
         if not low <= value <= high:
-            print(f"deformus anatomy: {name}: got {value:g}, expected a value in [{low:g}, {high:g}] mm", file=sys.stderr)
+            print(f"deformus anatomy: {name}: got {value:g}, expected a value in [{low:g}, {high:g}] mm",
+                  file=sys.stderr)
             return EXIT_INVALID_INPUT
     labels = forearm_labels(args.voxel_mm, args.length_mm)
     path = write_label_nifti(args.out, labels, args.voxel_mm)

@@ -8,6 +8,7 @@ triangulated surface) implements the same interface.
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Callable, ClassVar
 
@@ -19,30 +20,25 @@ from .model import Box
 LabelOf = Callable[[str], int]
 
 
-class Inclusion:
+class Inclusion(ABC):
     """What every inclusion kind provides (the pipeline, mesher and markers ask only this)."""
     kind: ClassVar[str]
     name: str
     tissue: str
 
-    @property
-    def tissues(self) -> tuple[str, ...]:
-        """The materials this inclusion paints."""
-        return (self.tissue,)
-
+    @abstractmethod
     def paint(self, points_m: np.ndarray, labels: np.ndarray, label_of: LabelOf) -> None:
         """Overwrite `labels` (N,) in place with this inclusion's tissue where the points (N x 3) lie inside it;
         points outside the body (label -1) are left alone."""
-        raise NotImplementedError
 
+    @abstractmethod
     def mesher_volumes(self, occ, box: Box) -> list[int]:
         """gmsh OCC volumes of the inclusion; the mesher fragments the box with them (conforming mesh) and
         removes the pieces outside the box."""
-        raise NotImplementedError
 
+    @abstractmethod
     def volume_m3(self, box: Box) -> float:
         """The inclusion's volume as written, inside the box; overlaps with others are not subtracted."""
-        raise NotImplementedError
 
     def outlines(self, box: Box, near_m: np.ndarray) -> list[np.ndarray]:
         """Undeformed outlines for markers, near a point (the probe): LINE_LIST point pairs (2K x 3), one
@@ -58,10 +54,11 @@ _CYLINDER, _HOLLOW_CYLINDER, _SPHERE, _ELLIPSOID, _LAYER = range(5)
 
 
 class _Analytic(Inclusion):
-    _code: ClassVar[int]
+    """A kind whose lookup is one row of the shared kernel's parameters."""
 
+    @abstractmethod
     def _row(self, label_of: LabelOf) -> np.ndarray:
-        raise NotImplementedError
+        """The kernel's parameter row (`_row(...)`)."""
 
     def paint(self, points_m, labels, label_of) -> None:
         _paint_kernel(points_m, labels, self._row(label_of))
@@ -142,10 +139,6 @@ class HollowCylinder(Cylinder):
     @property
     def radii_m(self) -> tuple[float, ...]:
         return (self.outer_radius_m, self.inner_radius_m)
-
-    @property
-    def tissues(self):
-        return (self.tissue, self.inner_tissue)
 
     def _row(self, label_of):
         return _row(_HOLLOW_CYLINDER, label_of(self.tissue), self.center_m, self.axis, self.length_m / 2,

@@ -10,7 +10,8 @@ the volume's bottom up to the skin, with air above. The skin height is found to 
 level of the body indicator smoothed by a Gaussian of one voxel, smoothed again along the skin (four voxels)
 to remove the terraces a binary volume leaves where the skin is nearly level, and interpolated bilinearly
 between column centres. On a 40 mm radius cylinder at 0.5 mm voxels that skin is within 0.06 mm of the true
-one and its normal within 1.4 degrees. The phantom frame puts the footprint's centre at x = y = 0 and the highest skin point at z = 0.
+one and its normal within 1.4 degrees. The phantom frame puts the footprint's centre at x = y = 0 and the
+highest skin point at z = 0.
 """
 from __future__ import annotations
 
@@ -147,7 +148,8 @@ def _read_voxels(path: Path, where: str, source: str, spacing_mm) -> tuple[np.nd
     if data.ndim != 3:
         raise SceneError(f"{source}: {where}.file: {str(path)!r} has shape {data.shape}, expected a 3-D volume")
     if not np.issubdtype(data.dtype, np.integer):
-        if not (np.issubdtype(data.dtype, np.floating) and np.all(np.isfinite(data)) and np.all(data == np.round(data))):
+        whole = np.issubdtype(data.dtype, np.floating) and np.all(np.isfinite(data)) and np.all(data == np.round(data))
+        if not whole:
             raise SceneError(f"{source}: {where}.file: {str(path)!r} holds non-integer values ({data.dtype}): "
                              "a label volume holds integer labels")
     return np.asarray(data).astype(np.int64), spacing

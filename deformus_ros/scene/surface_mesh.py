@@ -154,10 +154,11 @@ def _winding_numbers(points, corners):
     out = np.empty(len(points))
     for n in numba.prange(len(points)):
         total = 0.0
+        px, py, pz = points[n, 0], points[n, 1], points[n, 2]
         for t in range(len(corners)):
-            ax, ay, az = corners[t, 0, 0] - points[n, 0], corners[t, 0, 1] - points[n, 1], corners[t, 0, 2] - points[n, 2]
-            bx, by, bz = corners[t, 1, 0] - points[n, 0], corners[t, 1, 1] - points[n, 1], corners[t, 1, 2] - points[n, 2]
-            cx, cy, cz = corners[t, 2, 0] - points[n, 0], corners[t, 2, 1] - points[n, 1], corners[t, 2, 2] - points[n, 2]
+            ax, ay, az = corners[t, 0, 0] - px, corners[t, 0, 1] - py, corners[t, 0, 2] - pz
+            bx, by, bz = corners[t, 1, 0] - px, corners[t, 1, 1] - py, corners[t, 1, 2] - pz
+            cx, cy, cz = corners[t, 2, 0] - px, corners[t, 2, 1] - py, corners[t, 2, 2] - pz
             la = math.sqrt(ax * ax + ay * ay + az * az)
             lb = math.sqrt(bx * bx + by * by + bz * bz)
             lc = math.sqrt(cx * cx + cy * cy + cz * cz)
