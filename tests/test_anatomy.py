@@ -158,7 +158,9 @@ def icosphere(radius_m, subdivisions):
 
 
 def write_surface(path, vertices_m, faces):
-    meshio.write(str(path), meshio.Mesh(vertices_m * 1e3, [("triangle", faces)]))  # files in mm
+    # Files in mm; STL binary (meshio's ASCII-STL detection warns on overflow).
+    meshio.write(str(path), meshio.Mesh(vertices_m * 1e3, [("triangle", faces)]),
+                 **({"binary": True} if path.suffix == ".stl" else {}))
     return path
 
 
