@@ -1,10 +1,10 @@
 """Bench section: a segmented body (label volume) -- loading, first-contact preparation, frames against the box.
 
 Full: a 100 x 80 x 60 mm forearm-like volume at 0.5 mm voxels (3.8 M voxels); quick: the shipped forearm
-(54 x 60 x 44 mm) at the coarse mesh level. Preparation is timed cold (empty mesh/FEM/tile caches) and
-cached (a fresh simulator reading the disk caches), each in the bench's process: label loading (NIfTI read,
-reorientation, mapping, skin extraction), the FEM precompute (mesh, assembly, factorisation) and the first
-contact frame's tile.
+(54 x 60 x 44 mm) at the coarse mesh level, frames in the preview preset. Preparation is timed cold (empty
+mesh/FEM/tile caches) and cached (a fresh simulator reading the disk caches), each in the bench's process:
+label loading (NIfTI read, reorientation, mapping, skin extraction), the FEM precompute (mesh, assembly,
+factorisation) and the first contact frame's tile.
 """
 from __future__ import annotations
 
@@ -98,8 +98,8 @@ def anatomy(quick: bool):
             for name, load in (("label volume", anatomy_scene), ("box phantom", box_scene)):
                 for run in ("cold", "cached"):
                     columns[name].update(_preparation(load, run))
-                columns[name].update({f"{stage} ms (median)": seconds * 1e3
-                                      for stage, seconds in _frames(load(), "fast").items()})
+                frames = _frames(load(), "preview" if quick else "fast")
+                columns[name].update({f"{stage} ms (median)": seconds * 1e3 for stage, seconds in frames.items()})
         finally:
             assembly._MEMORY.clear()
             if previous_cache is None:
@@ -112,7 +112,8 @@ def anatomy(quick: bool):
         a, b = anatomy_column.get(measure, ""), box_column.get(measure, "")
         ratio = a / b if isinstance(a, float) and isinstance(b, float) and b > 0 else ""
         rows.append({"measure": measure, "label volume": a, "box phantom": b, "ratio": ratio})
-    return rows, ["Untilted presses of 1, 2, 3 mm at the top of the skin; frames with preset fast, after the first "
+    return rows, ["Untilted presses of 1, 2, 3 mm at the top of the skin; frames with preset fast (quick: preview), "
+                  "after the first "
                   "contact's tile. Cold: empty mesh/FEM/tile caches; cached: a fresh simulator reading them from "
                   "disk. On a curved skin a deeper press brings more skin within reach, so it can need a wider "
                   "tile (contact_prepare, once per tile, cached on disk)."]
