@@ -377,3 +377,20 @@ def test_bone_is_bright_at_its_surface_and_silent_behind_it(base_raw):
     assert surface.sum() > 20
     assert np.all(np.linalg.norm(p[surface] - [0, 0, -10e-3], axis=1) > 3.4e-3)
     assert np.all(p[surface][:, 2] > -10e-3)
+
+
+def test_a_tissue_of_its_own_scatterer_density_is_thinned_and_the_rest_unchanged(base_raw):
+    from deformus_ros.scatterers import fetch_field_of_view
+    pose = tilted_pose_mm((0, 0, 0), 0)
+    plain = fetch_field_of_view(scene_from_dict(base_raw), pose)
+    raw = copy.deepcopy(base_raw)
+    raw["materials"]["stiff"]["scatterer_density_per_mm3"] = 5.0
+    raw["inclusions"] = [{"type": "layer", "top_z_mm": -10, "bottom_z_mm": -30, "tissue": "stiff"}]
+    layered = scene_from_dict(raw)
+    seen = fetch_field_of_view(layered, pose)
+    shallow = plain.positions_m[:, 2] > -10e-3
+    # Above the layer the map is the plain one, scatterer for scatterer; in it a quarter of them remain.
+    assert np.array_equal(seen.positions_m[seen.positions_m[:, 2] > -10e-3], plain.positions_m[shallow])
+    deep_ratio = np.count_nonzero(seen.positions_m[:, 2] <= -10e-3) / np.count_nonzero(~shallow)
+    assert deep_ratio == pytest.approx(0.25, abs=0.02)
+    assert np.all(np.isin(seen.positions_m[:, 0], plain.positions_m[:, 0]))
