@@ -20,8 +20,11 @@ from .scene import Scene, tissue_labels
 # Poisson counts are drawn by inversion in chunks of this mean or less, so exp(-mean) never underflows.
 _POISSON_CHUNK_MEAN = 64.0
 _CELL_OFFSET = 1 << 31  # cell indices are shifted to non-negative before hashing
-# Acoustic shadow: the path to the skin is sampled at this step (well below a bone cortex's 2-3 mm).
-SHADOW_STEP_M = 0.5e-3
+# Acoustic shadow: rays along the beam this far apart (lateral, elevation; below the lateral resolution),
+# sampled at this step (well below a bone cortex's 2-3 mm); the bone's surface layer that still echoes.
+SHADOW_RAY_SPACING_M = (0.2e-3, 0.5e-3)
+SHADOW_STEP_M = 0.1e-3
+SHADOW_SURFACE_LAYER_M = 0.5e-3
 
 
 @dataclass(frozen=True)
@@ -60,36 +63,46 @@ def fetch_box(scene: Scene, pose: Pose, lower_probe_m, upper_probe_m, seed: int 
     h = scene.scatterers.cell_size_m
     cell_lower = np.floor(aabb_lower / h).astype(np.int64)
     cell_upper = np.floor(aabb_upper / h).astype(np.int64)
-    positions, normal_draws = _scatterers_in_oriented_box(
+    # Tissues of their own density: the map is drawn at the densest and thinned per tissue, each scatterer
+    # kept by its own hashed uniform (a Poisson process thinned independently is Poisson at the lower rate).
+    density_by_label = scene.scatterer_density_by_label
+    drawn_density = max(scene.scatterers.density_per_m3, float(density_by_label.max()))
+    positions, normal_draws, thinning = _scatterers_in_oriented_box(
         cell_lower, cell_upper, h, np.uint64(scene.seed if seed is None else seed),
-        scene.scatterers.density_per_m3 * h**3, pose.position_m, np.ascontiguousarray(pose.rotation),
+        drawn_density * h**3, pose.position_m, np.ascontiguousarray(pose.rotation),
         lower, upper, scene.box.lower_m, scene.box.upper_m)
     labels = tissue_labels(scene, positions)
     tissue = labels >= 0  # a segmented body has air inside its box
+    if np.any(density_by_label != drawn_density):
+        tissue &= thinning < density_by_label[np.maximum(labels, 0)] / drawn_density
     positions, normal_draws, labels = positions[tissue], normal_draws[tissue], labels[tissue]
     amplitudes = normal_draws * scene.echogenicity_by_label[labels]
     if any(m.shadowing for m in scene.materials):
-        amplitudes[acoustic_shadow(scene, positions, pose.rotation[:, 2])] = 0.0
+        amplitudes[acoustic_shadow(scene, positions, pose)] = 0.0
     return ScattererSet(positions, amplitudes, labels)
 
 
-def acoustic_shadow(scene: Scene, positions_m: np.ndarray, beam: np.ndarray) -> np.ndarray:
-    """(N,) bool: whether the straight path from each point back along the beam to the skin crosses a
-    shadowing tissue (bone) beyond the point's own SHADOW_STEP_M: no sound gets there and back. Traced through
-    the undeformed tissue along the unsteered beam; refraction and the steered plane waves' slanted paths are
-    not modelled. A bone's own surface layer (one step) stays: its bright boundary."""
-    shadowing = np.array([m.shadowing for m in scene.materials])
-    shadowed = np.zeros(len(positions_m), dtype=bool)
-    active = np.arange(len(positions_m))
-    step = 0
-    while len(active):
-        step += 1
-        labels = tissue_labels(scene, positions_m[active] - (step * SHADOW_STEP_M) * np.asarray(beam))
-        outside = labels < 0  # left the body through the skin
-        hit = ~outside & shadowing[np.maximum(labels, 0)]
-        shadowed[active[hit]] = True
-        active = active[~outside & ~hit]
-    return shadowed
+def acoustic_shadow(scene: Scene, positions_m: np.ndarray, pose: Pose) -> np.ndarray:
+    """(N,) bool: whether sound along the beam reaches each point only through a shadowing tissue (bone),
+    beyond that tissue's first SHADOW_SURFACE_LAYER_M. Parallel rays along the beam, SHADOW_RAY_SPACING_M
+    apart across it, are traced from above the points down through the undeformed tissue, and each point
+    takes its nearest ray's first shadowing depth. Refraction and the steered plane waves' slanted paths are
+    not modelled. A bone's surface layer stays: its bright boundary."""
+    q = pose.to_probe(positions_m)
+    if not len(q):
+        return np.zeros(0, dtype=bool)
+    spacing = np.asarray(SHADOW_RAY_SPACING_M)
+    lower, upper = q[:, :2].min(axis=0), q[:, :2].max(axis=0)
+    counts = np.floor((upper - lower) / spacing).astype(int) + 1
+    gx, gy = np.meshgrid(lower[0] + np.arange(counts[0]) * spacing[0], lower[1] + np.arange(counts[1]) * spacing[1],
+                         indexing="ij")
+    depths = np.arange(q[:, 2].min() - SHADOW_STEP_M, q[:, 2].max() + SHADOW_STEP_M, SHADOW_STEP_M)
+    samples = np.stack(np.broadcast_arrays(gx[:, :, None], gy[:, :, None], depths[None, None, :]), axis=-1)
+    labels = tissue_labels(scene, pose.to_phantom(samples.reshape(-1, 3))).reshape(samples.shape[:3])
+    shadowing = np.array([m.shadowing for m in scene.materials])[np.maximum(labels, 0)] & (labels >= 0)
+    hit = np.where(shadowing.any(axis=2), depths[np.argmax(shadowing, axis=2)], np.inf)  # (rays x, rays y)
+    ray = np.minimum(np.rint((q[:, :2] - lower) / spacing).astype(int), counts - 1)
+    return q[:, 2] > hit[ray[:, 0], ray[:, 1]] + SHADOW_SURFACE_LAYER_M
 
 
 def fetch_field_of_view(scene: Scene, pose: Pose, margin_m: float = 0.0, seed: int | None = None) -> ScattererSet:
@@ -192,6 +205,7 @@ def _scatterers_in_oriented_box(cell_lower, cell_upper, h, seed, mean_per_cell, 
     offsets[1:] = np.cumsum(counts)
     points = np.empty((offsets[-1], 3))
     amplitudes = np.empty(offsets[-1])
+    thinning = np.empty(offsets[-1])
     keep = np.zeros(offsets[-1], dtype=np.bool_)
     for c in numba.prange(n_cells):
         if counts[c] == 0:
@@ -200,12 +214,14 @@ def _scatterers_in_oriented_box(cell_lower, cell_upper, h, seed, mean_per_cell, 
         j = cell_lower[1] + (c // nz) % ny
         k = cell_lower[2] + c % nz
         key = _cell_key(seed, i, j, k)
+        thinning_stream = _splitmix(key ^ np.uint64(0x2545F4914F6CDD1D))
         for s in range(counts[c]):
             x, y, z, a = _scatterer(key, s, h, i, j, k)
             slot = offsets[c] + s
             points[slot, 0], points[slot, 1], points[slot, 2] = x, y, z
             amplitudes[slot] = a
+            thinning[slot] = _uniform(thinning_stream, s)
             keep[slot] = (_inside(x, y, z, position, rotation, lower, upper, 0.0)
                           and box_lower[0] <= x <= box_upper[0] and box_lower[1] <= y <= box_upper[1]
                           and box_lower[2] <= z <= box_upper[2])
-    return points[keep], amplitudes[keep]
+    return points[keep], amplitudes[keep], thinning[keep]

@@ -372,11 +372,14 @@ def test_bone_is_bright_at_its_surface_and_silent_behind_it(base_raw):
     bone = seen.labels == scene.label_of("bone")
     assert behind.sum() > 100 and not echo[behind].any()
     assert echo[beside].all()
-    # Only the bone's surface layer facing the probe echoes (0.5 mm of it).
+    # Only the bone's surface layer facing the probe echoes: 0.5 mm along the beam below where the nearest
+    # ray first meets it (rays 0.2 x 0.5 mm apart: on the top 2 mm of radius, within 0.2 mm of the top).
     surface = bone & echo
     assert surface.sum() > 20
-    assert np.all(np.linalg.norm(p[surface] - [0, 0, -10e-3], axis=1) > 3.4e-3)
-    assert np.all(p[surface][:, 2] > -10e-3)
+    top = -10e-3 + np.sqrt(np.maximum(16e-6 - r_axis ** 2, 0.0))
+    facing = bone & (r_axis < 2e-3)
+    assert np.all(p[surface & facing, 2] >= top[surface & facing] - 0.7e-3)
+    assert not echo[facing & (p[:, 2] < top - 0.7e-3)].any()
 
 
 def test_a_tissue_of_its_own_scatterer_density_is_thinned_and_the_rest_unchanged(base_raw):

@@ -41,12 +41,14 @@ def _press_poses(scene):
 
 
 def _frames(scene, preset: str) -> dict:
-    """Median seconds per stage (and per frame) over the presses, after the first contact's tile is built."""
+    """Median seconds per stage (and per frame) over the presses, once their tiles are built (a first pass:
+    on a curved skin a deeper press can reach a wider tile)."""
     from ..pipeline import Simulator
     simulator = Simulator(scene, preset)
     simulator.prepare()
     poses = _press_poses(scene)
-    simulator.simulate(poses[0])
+    for pose in poses:
+        simulator.simulate(pose)
     seconds = {}
     for pose in poses[1:] + poses[:1]:
         frame = simulator.simulate(pose)
@@ -112,8 +114,7 @@ def anatomy(quick: bool):
         a, b = anatomy_column.get(measure, ""), box_column.get(measure, "")
         ratio = a / b if isinstance(a, float) and isinstance(b, float) and b > 0 else ""
         rows.append({"measure": measure, "label volume": a, "box phantom": b, "ratio": ratio})
-    return rows, ["Untilted presses of 1, 2, 3 mm at the top of the skin; frames with preset fast (quick: preview), "
-                  "after the first "
-                  "contact's tile. Cold: empty mesh/FEM/tile caches; cached: a fresh simulator reading them from "
-                  "disk. On a curved skin a deeper press brings more skin within reach, so it can need a wider "
-                  "tile (contact_prepare, once per tile, cached on disk)."]
+    return rows, ["Untilted presses of 1, 2, 3 mm at the top of the skin; frames with preset fast (quick: preview). "
+                  "Cold: empty mesh/FEM/tile caches; cached: a fresh simulator reading them from disk. Frames are "
+                  "timed on a second pass over the presses: on a curved skin a deeper press brings more skin "
+                  "within reach and can need a wider tile (once per tile, cached on disk)."]

@@ -311,8 +311,10 @@ def _read_materials(data: Any, source: str) -> tuple[Material, ...]:
                        expected="a Poisson ratio in (-1, 0.5); 0.5 is incompressible and cannot be solved")
         echo = r.get("echogenicity", "float", 1.0, lambda v: v >= 0, ">= 0 (0 = anechoic)")
         shadowing = r.get("shadowing", "bool", False)
+        density = r.get("scatterer_density_per_mm3", "float", None, lambda v: v is None or v > 0,
+                        "> 0 scatterers per mm^3 (absent: the scene's scatterers.density_per_mm3)")
         r.done()
-        out.append(Material(str(name), e_pa, nu, echo, void, shadowing))
+        out.append(Material(str(name), e_pa, nu, echo, void, shadowing, None if density is None else density / MM**3))
     return tuple(out)
 
 

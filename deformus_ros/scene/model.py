@@ -41,6 +41,7 @@ class Material:
     void: bool = False  # not meshed: a fluid-filled or empty cavity with no stiffness
     # Sound does not pass it (bone: it reflects nearly all of it): tissue beyond it along the beam is silent.
     shadowing: bool = False
+    scatterer_density_per_m3: float | None = None  # None: the scene's `scatterers.density_per_mm3`
 
 
 @dataclass(frozen=True)
@@ -238,6 +239,12 @@ class Scene:
     @property
     def echogenicity_by_label(self) -> np.ndarray:
         return np.array([m.echogenicity for m in self.materials])
+
+    @property
+    def scatterer_density_by_label(self) -> np.ndarray:
+        """Scatterers per m^3 in each material (its own density, or the scene's)."""
+        return np.array([self.scatterers.density_per_m3 if m.scatterer_density_per_m3 is None
+                         else m.scatterer_density_per_m3 for m in self.materials])
 
 
 def _pixel_centres(span: tuple[float, float], step: float) -> np.ndarray:
