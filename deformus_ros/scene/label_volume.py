@@ -31,7 +31,7 @@ NIFTI_SUFFIXES = (".nii", ".nii.gz")
 OBLIQUE_TOLERANCE = 1e-6
 SMOOTHING_VOXELS = 1.0  # Gaussian sigma of the body indicator whose 0.5 level is the skin
 SKIN_SMOOTHING_VOXELS = 4.0  # then of the skin heights along x and y
-BISECTION_STEPS = 48
+BISECTION_STEPS = 40  # halvings of the skin's height range (10 mm: to 1e-14 m)
 # Part of the scene's hash: a mesh cached for one skin extraction is not reused for another.
 SKIN_MODEL = f"height-field-v1-{SMOOTHING_VOXELS:g}-{SKIN_SMOOTHING_VOXELS:g}"
 # NIfTI spatial units; a file that does not say ("unknown") is taken to be in mm, as scanners write them.
@@ -72,7 +72,7 @@ class HeightFieldSkin:
         """Distance along the downward unit `beam` from each origin to the skin (NaN: it misses the skin,
         or meets the body through a side wall). The skin is assumed met once from above along the beam."""
         o = np.ascontiguousarray(np.asarray(origins_m, dtype=float).reshape(-1, 3))
-        return _beam_depths(o, np.asarray(beam, dtype=float), self.depth_m, *self._grid())
+        return _beam_depths(o, np.asarray(beam, dtype=float), float(self.heights_m.min()), *self._grid())
 
     def on_skin(self, points_m: np.ndarray, tolerance_m: float = 1e-9) -> np.ndarray:
         p = np.asarray(points_m, dtype=float)
@@ -268,12 +268,12 @@ def _heights(xy, heights, spacing, half):
 
 
 @numba.njit(cache=True, parallel=True)
-def _beam_depths(origins, beam, depth, heights, spacing, half):
+def _beam_depths(origins, beam, lowest, heights, spacing, half):
     out = np.full(len(origins), np.nan)
     for n in numba.prange(len(origins)):
         ox, oy, oz = origins[n, 0], origins[n, 1], origins[n, 2]
-        # Between the plane z = 0 (at or above the skin) and the bottom z = -depth (below it).
-        t_above, t_below = -oz / beam[2], (-depth - oz) / beam[2]
+        # Between the plane z = 0 (at or above the skin) and the skin's lowest point (at or below it).
+        t_above, t_below = -oz / beam[2], (lowest - oz) / beam[2]
         for _ in range(BISECTION_STEPS):
             t = 0.5 * (t_above + t_below)
             s = _height(ox + t * beam[0], oy + t * beam[1], heights, spacing, half)
@@ -283,7 +283,7 @@ def _beam_depths(origins, beam, depth, heights, spacing, half):
                 t_below = t
         t = 0.5 * (t_above + t_below)
         s = _height(ox + t * beam[0], oy + t * beam[1], heights, spacing, half)
-        if not np.isnan(s) and abs(oz + t * beam[2] - s) <= 1e-9 * max(depth, 1.0):
+        if not np.isnan(s) and abs(oz + t * beam[2] - s) <= 1e-12:
             out[n] = t
     return out
 
