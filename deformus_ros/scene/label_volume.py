@@ -163,6 +163,10 @@ def _read_nifti(path: Path, where: str, source: str):
         data = np.asanyarray(image.dataobj)
     except Exception as e:  # nibabel raises several kinds for a broken file
         raise SceneError(f"{source}: {where}.file: {str(path)!r} could not be read as NIfTI: {e}") from None
+    if data.ndim == 4 and data.shape[3] == 1:  # a single-volume series
+        data = data[..., 0]
+    if data.ndim != 3:
+        raise SceneError(f"{source}: {where}.file: {str(path)!r} has shape {data.shape}, expected a 3-D volume")
     linear = np.asarray(image.affine, dtype=float)[:3, :3]
     norms = np.linalg.norm(linear, axis=0)
     if not np.all(np.isfinite(linear)) or np.any(norms == 0):
