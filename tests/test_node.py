@@ -529,6 +529,24 @@ def test_closed_loop_reaches_2_n_through_the_node_topics_only(ros, scene_path):
     assert forces[0] == 0.0 and len(forces) <= 8
 
 
+def test_node_serves_a_segmented_forearm(ros, scene_path):
+    """A label-volume scene with a curved skin, through the node: pressed 2 mm into the top of the limb."""
+    from deformus_ros.pipeline import Simulator
+    node = DeformusNode(simulator_factory=Simulator, context=ros.ctx, parameter_overrides=[
+        Parameter("scene", value=str(scene_path.parent / "forearm.yaml")), Parameter("preset", value="preview"),
+        Parameter("scene_overrides", value=["mesh.level=coarse"])])
+    ros.node = node
+    ros.executor.add_node(node)
+    wait_for(lambda: node.state == "running", timeout=300, what="the simulator to build")
+    wait_for(lambda: ros.pub.get_subscription_count() and ros.image_sub.get_publisher_count())
+    ros.send(1_000_000_000, position=(0.0, 0.0, -0.0026), frame_id="phantom")  # the skin there: z = -0.6 mm
+    wait_for(lambda: ros.images and ros.wrenches, timeout=120, what="an image and a wrench")
+    assert image_array(ros.images[0]).mean() > 10  # the coupled face images tissue
+    assert ros.wrenches[0].wrench.force.z < -0.1  # the tissue pushes the probe back against its beam
+    diag = ros.status()
+    assert diag["scene"].startswith("forearm") and "contact" in diag["stages"].split(",")
+
+
 class WebSocketClient:
     """The least of a WebSocket client (RFC 6455) that a Foxglove server talks to."""
 
