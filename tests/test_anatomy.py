@@ -325,12 +325,17 @@ def test_air_below_the_skin_is_a_clear_error(base_raw, tmp_path):
 def test_open_surface_mesh_is_a_clear_error(base_raw, tmp_path):
     vertices, faces = icosphere(5e-3, 1)
     path = write_surface(tmp_path / "open.stl", vertices + [0, 0, -12e-3], faces[1:])
-    with pytest.raises(SceneError, match=r"open.stl' is not a closed surface: 3 edges belong to one triangle"):
+    with pytest.raises(SceneError, match=r"open.stl' does not bound a solid: 3 edges belong to one triangle"):
         analytic(base_raw, [{"type": "surface_mesh", "file": str(path), "tissue": "stiff"}])
     flipped = faces.copy()
     flipped[0] = flipped[0, ::-1]
     path = write_surface(tmp_path / "twisted.ply", vertices + [0, 0, -12e-3], flipped)
-    with pytest.raises(SceneError, match=r"twisted.ply' is not a closed surface: .*inconsistent orientation"):
+    with pytest.raises(SceneError, match=r"twisted.ply' does not bound a solid: .*inconsistent orientation"):
+        analytic(base_raw, [{"type": "surface_mesh", "file": str(path), "tissue": "stiff"}])
+    # Two overlapping spheres in one file: closed and consistently oriented, but crossing each other.
+    path = write_surface(tmp_path / "crossing.stl", np.vstack([vertices, vertices + [3e-3, 0.4e-3, 0.2e-3]])
+                         + [0, 0, -12e-3], np.vstack([faces, faces + len(vertices)]))
+    with pytest.raises(SceneError, match=r"crossing.stl' does not bound a solid: it intersects itself: \d+ edges"):
         analytic(base_raw, [{"type": "surface_mesh", "file": str(path), "tissue": "stiff"}])
     with pytest.raises(SceneError, match=r"inclusions.0.file: '.*nowhere.stl' not found"):
         analytic(base_raw, [{"type": "surface_mesh", "file": str(tmp_path / "nowhere.stl"), "tissue": "stiff"}])

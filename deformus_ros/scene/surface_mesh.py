@@ -1,8 +1,9 @@
 """A closed triangulated surface (STL, OBJ, PLY, VTK, ... read with meshio) as an inclusion of one tissue.
 
 On load the surface is checked to bound a solid: every edge is shared by exactly two triangles that use it
-in opposite directions (closed, edge-manifold and consistently oriented), no triangle is degenerate, and the
-enclosed volume is not zero. Self-intersection is not checked. The triangles are oriented outward (a surface
+in opposite directions (closed, edge-manifold and consistently oriented), no triangle is degenerate, the
+enclosed volume is not zero, and no edge passes through a triangle it does not belong to (self-intersection;
+two triangles overlapping in one plane are not detected). The triangles are oriented outward (a surface
 written inside-out is flipped). Inside is decided by the generalised winding number (the solid angle the
 surface subtends, over 4 pi), which is robust to points exactly above vertices or edges, where a ray-parity
 test miscounts.
@@ -24,6 +25,7 @@ from .model import SceneError
 MESH_SUFFIXES = (".stl", ".obj", ".ply", ".vtk", ".vtu", ".off", ".msh")
 # A degenerate triangle: area below this fraction of the squared mean edge length.
 DEGENERATE_AREA_FRACTION = 1e-12
+MAX_BUCKETS = 1 << 21  # the self-intersection search's grid
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,7 +110,7 @@ def read_surface_mesh(path: Path, where: str, source: str, scale_m: float) -> tu
     tris = inverse.reshape(-1)[tris]
     problem = closed_surface_problem(vertices, tris)
     if problem:
-        raise SceneError(f"{source}: {where}.file: {str(path)!r} is not a closed surface: {problem}")
+        raise SceneError(f"{source}: {where}.file: {str(path)!r} does not bound a solid: {problem}")
     if enclosed_volume_m3(vertices, tris) < 0:
         tris = tris[:, [0, 2, 1]]
     return vertices, tris, hashlib.sha256(path.read_bytes()).hexdigest()
@@ -116,7 +118,8 @@ def read_surface_mesh(path: Path, where: str, source: str, scale_m: float) -> tu
 
 def closed_surface_problem(vertices: np.ndarray, triangles: np.ndarray) -> str:
     """Why the triangles do not bound a solid ("" when they do): degenerate triangles, edges not shared by
-    exactly two triangles, or neighbours that disagree on the orientation, or zero enclosed volume."""
+    exactly two triangles, neighbours that disagree on the orientation, zero enclosed volume, or an edge
+    through another triangle (coplanar overlaps are not detected)."""
     a, b, c = (vertices[triangles[:, k]] for k in range(3))
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
     edge = np.mean([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1), np.linalg.norm(a - c, axis=1)])
@@ -138,7 +141,96 @@ def closed_surface_problem(vertices: np.ndarray, triangles: np.ndarray) -> str:
                 "their triangles (inconsistent orientation, or a non-orientable surface)")
     if abs(enclosed_volume_m3(vertices, triangles)) <= 1e-12 * np.ptp(vertices, axis=0).prod():
         return "it encloses no volume"
+    # Two triangles that cross each other (not in one plane) always have an edge through the other one.
+    piercing = _piercing_edges(vertices, triangles, undirected)
+    if piercing.any():
+        return (f"it intersects itself: {int(piercing.sum())} edges pass through a triangle they do not belong "
+                f"to (first: the edge between vertices {undirected[np.argmax(piercing)].tolist()})")
     return ""
+
+
+def _piercing_edges(vertices, triangles, edges) -> np.ndarray:
+    """(E,) bool: whether each edge meets a triangle that shares no vertex with it."""
+    corners = np.ascontiguousarray(vertices[triangles])
+    lower, upper = corners.min(axis=1), corners.max(axis=1)
+    extent = np.maximum(vertices.max(axis=0) - vertices.min(axis=0), 1e-300)
+    # Bucket cells about twice the mean edge, fewer than MAX_BUCKETS in all.
+    mean_edge = float(np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1).mean())
+    cell = max(2 * mean_edge, float(np.prod(extent) / MAX_BUCKETS) ** (1 / 3))
+    origin = vertices.min(axis=0)
+    shape = (np.floor(extent / cell).astype(np.int64) + 1)
+    first = np.floor((lower - origin) / cell).astype(np.int64)
+    last = np.floor((upper - origin) / cell).astype(np.int64)
+    starts, members = _bucket_triangles(first, last, shape)
+    return _edges_through_triangles(np.ascontiguousarray(vertices), np.ascontiguousarray(triangles),
+                                    np.ascontiguousarray(edges), corners, origin, cell, shape, starts, members)
+
+
+@numba.njit(cache=True)
+def _bucket_triangles(first, last, shape):
+    """CSR lists of the triangles whose bounding box touches each cell."""
+    counts = np.zeros(shape[0] * shape[1] * shape[2] + 1, dtype=np.int64)
+    for t in range(first.shape[0]):
+        for i in range(first[t, 0], last[t, 0] + 1):
+            for j in range(first[t, 1], last[t, 1] + 1):
+                for k in range(first[t, 2], last[t, 2] + 1):
+                    counts[(i * shape[1] + j) * shape[2] + k + 1] += 1
+    starts = np.cumsum(counts)
+    fill = starts[:-1].copy()
+    members = np.empty(starts[-1], dtype=np.int64)
+    for t in range(first.shape[0]):
+        for i in range(first[t, 0], last[t, 0] + 1):
+            for j in range(first[t, 1], last[t, 1] + 1):
+                for k in range(first[t, 2], last[t, 2] + 1):
+                    c = (i * shape[1] + j) * shape[2] + k
+                    members[fill[c]] = t
+                    fill[c] += 1
+    return starts, members
+
+
+@numba.njit(cache=True, parallel=True)
+def _edges_through_triangles(vertices, triangles, edges, corners, origin, cell, shape, starts, members):
+    """Per edge: whether its open segment meets a triangle not sharing its vertices (Moeller-Trumbore)."""
+    out = np.zeros(len(edges), dtype=np.bool_)
+    for e in numba.prange(len(edges)):
+        a, b = edges[e, 0], edges[e, 1]
+        p, q = vertices[a], vertices[b]
+        lo = np.minimum(p, q)
+        hi = np.maximum(p, q)
+        c0 = np.floor((lo - origin) / cell).astype(np.int64)
+        c1 = np.floor((hi - origin) / cell).astype(np.int64)
+        d = q - p
+        for i in range(c0[0], c1[0] + 1):
+            for j in range(c0[1], c1[1] + 1):
+                for k in range(c0[2], c1[2] + 1):
+                    c = (i * shape[1] + j) * shape[2] + k
+                    for m in range(starts[c], starts[c + 1]):
+                        t = members[m]
+                        if out[e]:
+                            break
+                        tri = triangles[t]
+                        if tri[0] == a or tri[1] == a or tri[2] == a or tri[0] == b or tri[1] == b or tri[2] == b:
+                            continue
+                        v0 = corners[t, 0]
+                        e1 = corners[t, 1] - v0
+                        e2 = corners[t, 2] - v0
+                        h = np.cross(d, e2)
+                        det = np.dot(e1, h)
+                        scale = np.sqrt(np.dot(d, d) * np.dot(e1, e1) * np.dot(e2, e2))
+                        if abs(det) <= 1e-12 * scale:
+                            continue  # parallel to the triangle's plane
+                        s = p - v0
+                        u = np.dot(s, h) / det
+                        qv = np.cross(s, e1)
+                        v = np.dot(d, qv) / det
+                        w = np.dot(e2, qv) / det
+                        # On the triangle's boundary counts (the surface touches itself there); at the
+                        # edge's own ends it does not (a vertex lying on the other surface is caught by its
+                        # other edges, and round-off at shared corners stays out).
+                        margin = 1e-9
+                        if u >= 0.0 and v >= 0.0 and u + v <= 1.0 and margin < w < 1 - margin:
+                            out[e] = True
+    return out
 
 
 def enclosed_volume_m3(vertices: np.ndarray, triangles: np.ndarray) -> float:
