@@ -92,7 +92,7 @@ def back_project(probe: Probe, skin, pose: Pose) -> BackProjection:
     no_contact = BackProjection(pose, pose, 0.0, False, np.full(3, np.nan))
     if beam[2] > -MIN_BEAM_DOWNWARD:
         return no_contact
-    best = _deepest_point_on_flat_skin(probe, pose) if getattr(skin, "flat", False) else None
+    best = _deepest_point_on_flat_skin(probe, pose) if skin.flat else None
     if best is None or not np.isfinite(skin.height_at(best[1][:2])):
         best = _deepest_point_by_search(probe, skin, pose)
         if best is None:

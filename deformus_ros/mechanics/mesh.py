@@ -2,9 +2,9 @@
 
 The box and its inclusions are fragmented into conforming volumes, so a 1 mm vessel wall is meshed as a
 wall rather than staircased (each inclusion kind gives the mesher its volumes). A segmented body (a label
-volume) is meshed as its box and mapped onto its curved skin (`skin_mesh`); its tissues are then taken at
-the element centroids, not conforming. Each tetrahedron's material is the tissue at its centroid (`tissue_labels`);
-void tissues (a lumen) are not meshed. The result is cached on disk by the scene's geometry hash, so a
+volume) is meshed as its box and mapped onto its curved skin (`skin_mesh`), its tissue boundaries not
+conforming. Each tetrahedron's material is the tissue at its centroid (`tissue_labels`); void tissues (a
+lumen) are not meshed. The result is cached on disk by the scene's geometry hash, so a
 second start reads a file instead of meshing.
 """
 from __future__ import annotations
