@@ -1,4 +1,4 @@
-"""The `deformus` command: check-scene, frame, simulate, demo, bench, node, replay, trajectories, dataset.
+"""The `deformus` command: check-scene, frame, simulate, demo, bench, node, replay, trajectories, dataset, anatomy.
 
 Exit status: 0 on success; 2 on invalid input (scene, pose, trajectory, recording), with the error on
 stderr - for `simulate` and `demo` also when any pose was refused (the others are still simulated and
@@ -43,21 +43,30 @@ def _load(args):
 
 
 def cmd_check_scene(args) -> int:
+    import numpy as np
+
     from .scatterers import expected_count
     scene = _load(args)
     box, probe, acq = scene.box, scene.probe, scene.acquisition
     print(f"scene {scene.name!r} ({scene.source}), content hash {scene.content_hash}, seed {scene.seed}")
-    print(f"phantom {box.size_x_m * 1e3:g} x {box.size_y_m * 1e3:g} x {box.depth_m * 1e3:g} mm of "
-          f"{scene.background}")
+    if scene.label_volume is None:
+        print(f"phantom {box.size_x_m * 1e3:g} x {box.size_y_m * 1e3:g} x {box.depth_m * 1e3:g} mm of "
+              f"{scene.background}")
+    else:
+        volume = scene.label_volume
+        lowest = float(np.nanmin(volume.skin.heights_m))
+        print(f"phantom from the label volume {volume.path}: {' x '.join(map(str, volume.labels.shape))} voxels of "
+              f"{' x '.join(f'{v * 1e3:g}' for v in volume.spacing_m)} mm, body {box.size_x_m * 1e3:g} x "
+              f"{box.size_y_m * 1e3:g} x {box.depth_m * 1e3:.4g} mm, skin from 0 down to {lowest * 1e3:.2f} mm")
+        for label, volume_m3 in volume.volume_by_label_m3().items():
+            print(f"  {scene.materials[label].name:<16} {volume_m3 * 1e9:.0f} mm^3")
     print("tissues:")
     for m in scene.materials:
         mech = "void (not meshed)" if m.void else f"E {m.youngs_modulus_pa / 1e3:g} kPa, nu {m.poisson_ratio:g}"
         print(f"  {m.name:<16} {mech}, echogenicity {m.echogenicity:g}")
     print("inclusions:")
     for inc in scene.inclusions:
-        print(f"  {inc.name:<16} {inc.kind}, {inc.tissue}"
-              + (f" around {inc.inner_tissue}" if inc.inner_tissue else "")
-              + f", approx. volume {inclusion_volume_m3(scene, inc) * 1e9:.0f} mm^3")
+        print(f"  {inc.name:<16} {inc.describe()}, approx. volume {inc.volume_m3(box) * 1e9:.0f} mm^3")
     print(f"probe {probe.name}: {probe.n_elements} elements, pitch {probe.pitch_m * 1e3:g} mm, "
           f"fc {probe.center_frequency_hz / 1e6:g} MHz, bandwidth {probe.fractional_bandwidth * 100:g} %, "
           f"face {probe.face_length_m * 1e3:g} x {probe.face_width_m * 1e3:g} mm, "
@@ -73,24 +82,6 @@ def cmd_check_scene(args) -> int:
     print(f"expected scatterers in the field of view: {expected_count(scene, fov_volume):.0f} "
           f"({scene.scatterers.density_per_m3 * 1e-9:g} per mm^3, {acq.elevation_slab_m * 1e3:g} mm slab)")
     return 0
-
-
-def inclusion_volume_m3(scene, inclusion) -> float:
-    """Volume of an inclusion as written (a cylinder counted over its length inside the box, a layer over
-    the box's cross-section); overlaps with other inclusions are not subtracted."""
-    import math
-
-    import numpy as np
-    box = scene.box
-    if inclusion.kind in ("cylinder", "hollow_cylinder"):
-        # The box's extent along the (unit) axis bounds a cylinder that runs through the walls.
-        extent = float(np.abs(np.asarray(inclusion.axis)) @ (box.upper_m - box.lower_m))
-        return math.pi * inclusion.outer_radius_m ** 2 * min(inclusion.length_m, extent)
-    if inclusion.kind == "sphere":
-        return 4 / 3 * math.pi * inclusion.outer_radius_m ** 3
-    if inclusion.kind == "ellipsoid":
-        return 4 / 3 * math.pi * float(np.prod(inclusion.semi_axes_m))
-    return box.size_x_m * box.size_y_m * (inclusion.top_z_m - inclusion.bottom_z_m)
 
 
 def cmd_frame(args) -> int:
@@ -214,6 +205,20 @@ def _demo_sweep(args) -> int:
     return 2 if result.rejected else 0
 
 
+def cmd_anatomy(args) -> int:
+    from .anatomy import FOREARM_LABELS, forearm_labels, write_label_nifti
+    for name, value, low, high in (("--voxel-mm", args.voxel_mm, 0.05, 5), ("--length-mm", args.length_mm, 5, 500)):
+        if not low <= value <= high:
+            print(f"deformus anatomy: {name}: got {value:g}, expected a value in [{low:g}, {high:g}] mm",
+                  file=sys.stderr)
+            return EXIT_INVALID_INPUT
+    labels = forearm_labels(args.voxel_mm, args.length_mm)
+    path = write_label_nifti(args.out, labels, args.voxel_mm)
+    print(f"wrote {path}: {' x '.join(str(n) for n in labels.shape)} voxels of {args.voxel_mm:g} mm, labels "
+          + ", ".join(f"{v} {name}" for name, v in FOREARM_LABELS.items()))
+    return 0
+
+
 def cmd_bench(args) -> int:
     from .bench import run_bench
     return run_bench(quick=args.quick, out_dir=Path(args.out))
@@ -259,6 +264,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sweep", action="store_true",
                    help="instead: the freehand sweep along the vessel (50 mm at 3 mm), force and depth plotted")
     p.set_defaults(run=cmd_demo)
+
+    p = sub.add_parser("anatomy", help="write the sample forearm label volume (NIfTI) that forearm.yaml loads")
+    p.add_argument("kind", choices=("forearm",))
+    p.add_argument("--out", type=Path, required=True, help="output .nii or .nii.gz")
+    p.add_argument("--voxel-mm", type=float, default=0.5)
+    p.add_argument("--length-mm", type=float, default=60.0, help="extent along the arm")
+    p.set_defaults(run=cmd_anatomy)
 
     p = sub.add_parser("bench", help="what accuracy costs in time: tables and plots")
     p.add_argument("--quick", action="store_true", help="small sizes (minutes), as run in the test suite")

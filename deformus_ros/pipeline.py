@@ -124,6 +124,11 @@ class Simulator:
         start = time.perf_counter()
         fetch_box(self.scene, Pose(np.zeros(3), np.diag([1.0, -1.0, -1.0])), np.full(3, -1e-3), np.full(3, 1e-3))
         seconds["jit_scatterers"] = time.perf_counter() - start
+        if not self.scene.skin.flat:  # a curved skin's ray search is compiled code too
+            from .backprojection import back_project
+            start = time.perf_counter()
+            back_project(self.scene.probe, self.scene.skin, Pose(np.zeros(3), np.diag([1.0, -1.0, -1.0])))
+            seconds["jit_skin"] = time.perf_counter() - start
         if deformation and self.scene.effects["deformation"] != "off":
             start = time.perf_counter()
             self.mechanics()
@@ -148,7 +153,7 @@ class Simulator:
         check_beam_into_tissue(pose)
         timer = _StageTimer()
         with timer("backprojection"):
-            projection = back_project(self.scene.probe, self.scene.box, pose)
+            projection = back_project(self.scene.probe, self.scene.skin, pose)
         effects = resolve_effects(self.scene, projection.in_contact)
         if not effects.deformation:
             self._contact_history = None  # contact lost: the skin no longer sticks anywhere

@@ -59,7 +59,7 @@ def _accuracy(scene, mechanics) -> dict:
     from deformus_ros.mechanics import contact, fields
     from deformus_ros.pose import tilted_pose_mm
     pose = tilted_pose_mm((0, 0, -ACCURACY_INDENTATION_MM))
-    result = contact.solve_contact(mechanics, scene.probe, pose, back_project(scene.probe, scene.box, pose), None)
+    result = contact.solve_contact(mechanics, scene.probe, pose, back_project(scene.probe, scene.skin, pose), None)
     result.require_sound()
     ring, lumen = _vessel_points(scene), _lumen_points(scene)
     moved = lumen + fields.displacement_at(mechanics, result.point_displacement_m, lumen)
@@ -105,7 +105,7 @@ def run(quick: bool = False) -> dict:
                 warm = time.perf_counter() - start
                 frame_ms, field_ms, iterations = [], [], []
                 for pose in _poses():
-                    bp = back_project(scene.probe, scene.box, pose)
+                    bp = back_project(scene.probe, scene.skin, pose)
                     for _ in range(repeats):
                         start = time.perf_counter()
                         result = contact.solve_contact(mechanics, scene.probe, pose, bp, scene.friction)
@@ -116,7 +116,7 @@ def run(quick: bool = False) -> dict:
                     iterations.append(result.iterations)
                 pose = _poses()[1]
                 result = contact.solve_contact(mechanics, scene.probe, pose,
-                                               back_project(scene.probe, scene.box, pose), scene.friction)
+                                               back_project(scene.probe, scene.skin, pose), scene.friction)
                 vessel_u[name] = fields.displacement_at(mechanics, result.point_displacement_m,
                                                         _vessel_points(scene))
                 q = mechanics.mesh.quality
