@@ -106,6 +106,7 @@ class Simulator:
             raise SceneError(f"preset: got {self.preset!r}, expected one of {PRESETS}")
         self._mechanics = None
         self._last_contact = None  # (pose, back-projection, contact result) of the last deformed frame
+        self._large_equilibrium = None  # the last neo-Hookean frame's solution: the next one starts there
 
     # -------------------------------------------------------------------------------------- set-up
     def prepare(self, deformation: bool = True) -> dict[str, float]:
@@ -219,8 +220,14 @@ class Simulator:
         if last is not None and last[0].same_as(pose) and last[1] == effects.friction:
             timer.seconds["contact_reused"] = 0.0
             return last[2]
-        contact = contact_mechanics.solve_contact(self._mechanics, self.scene.probe, pose, projection,
-                                                  self.scene.friction if effects.friction else None)
+        if self.scene.mechanics.model == "neo_hookean":
+            from .mechanics.large_contact import solve_large_contact
+            # Frictionless (its stages list no `friction`), warm-started from the previous such frame.
+            contact, self._large_equilibrium = solve_large_contact(self._mechanics, self.scene, pose, projection,
+                                                                   self._large_equilibrium)
+        else:
+            contact = contact_mechanics.solve_contact(self._mechanics, self.scene.probe, pose, projection,
+                                                      self.scene.friction if effects.friction else None)
         # The solve times its own steps: contact_prepare (a new tile), contact, friction, displacement_field.
         timer.seconds.update(contact.stage_seconds)
         self._last_contact = (pose, effects.friction, contact)

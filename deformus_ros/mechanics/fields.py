@@ -231,3 +231,49 @@ def displacement_bounds_in_box(mechanics: Mechanics, point_displacement_m: np.nd
     if not len(u):
         return 0.0, np.zeros(3)
     return float(np.linalg.norm(u, axis=1).max()), np.abs(u).max(axis=0)
+
+
+# Strain is averaged over cubes of this side, so the measure does not grow as the mesh is refined under the
+# probe's rounded corner (where the pointwise strain of a sharp-cornered contact grows without bound).
+STRAIN_AVERAGING_LENGTH_M = 3e-3
+
+
+def averaged_principal_strain(mechanics: Mechanics, point_displacement_m: np.ndarray | None,
+                              averaging_length_m: float = STRAIN_AVERAGING_LENGTH_M) -> float:
+    """The largest principal strain magnitude of the small-strain tensor sym(grad u) averaged (by volume) over
+    any cube of side `averaging_length_m` on a fixed grid (stride half the side) that tissue fills at least
+    half of: a mesh-independent measure of how far a linear solution is from small strain (0.2 = 20 %)."""
+    if point_displacement_m is None:
+        return 0.0
+    _, inverse_jacobian = element_gradients(mechanics)
+    grad_bary = np.concatenate([-inverse_jacobian.sum(axis=1, keepdims=True), inverse_jacobian], axis=1)
+    u = point_displacement_m[mechanics.element_points]
+    if mechanics.order == 1:
+        grad_u = np.einsum("mkc,mkd->mcd", u, grad_bary)
+    else:  # at the centroid, where the vertex functions' gradients vanish and each edge's is grad(l_a + l_b)
+        grad_u = np.einsum("mjc,mjd->mcd", u[:, 4:], np.stack([grad_bary[:, a] + grad_bary[:, b]
+                                                             for a, b in P2_LOCAL_EDGES], axis=1))
+    strain = 0.5 * (grad_u + np.transpose(grad_u, (0, 2, 1)))
+    vertices = mechanics.points_m[mechanics.element_points[:, :4]]
+    volume = np.abs(np.linalg.det(np.transpose(vertices[:, 1:] - vertices[:, :1], (0, 2, 1)))) / 6
+    cell = averaging_length_m / 2
+    index = np.floor(vertices.mean(axis=1) / cell).astype(np.int64)
+    index -= index.min(axis=0)
+    shape = tuple(index.max(axis=0) + 2)
+    flat = np.ravel_multi_index(index.T, shape)
+    n_cells = int(np.prod(shape))
+    weighted = np.stack([np.bincount(flat, volume * strain[:, i, j], n_cells) for i, j in
+                         ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))], axis=1).reshape(*shape, 6)
+    filled = np.bincount(flat, volume, n_cells).reshape(shape)
+
+    def cube_sum(a):  # sum over the 2 x 2 x 2 cells that make one averaging cube
+        return sum(a[i:a.shape[0] - 1 + i, j:a.shape[1] - 1 + j, k:a.shape[2] - 1 + k]
+                   for i in (0, 1) for j in (0, 1) for k in (0, 1))
+
+    tissue = cube_sum(filled)
+    full = tissue >= 0.5 * averaging_length_m ** 3
+    if not full.any():
+        return 0.0
+    mean = cube_sum(weighted)[full] / tissue[full, None]
+    tensors = mean[:, [0, 3, 4, 3, 1, 5, 4, 5, 2]].reshape(-1, 3, 3)
+    return float(np.abs(np.linalg.eigvalsh(tensors)).max())

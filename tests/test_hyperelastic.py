@@ -1,0 +1,169 @@
+"""Large strain: the neo-Hookean element against closed forms, its contact against the linear model."""
+import numpy as np
+import pytest
+import scipy.optimize
+import scipy.sparse.linalg as spla
+
+from deformus_ros.backprojection import back_project
+from deformus_ros.mechanics import assembly as fem
+from deformus_ros.mechanics import contact, large_contact
+from deformus_ros.mechanics.fields import averaged_principal_strain
+from deformus_ros.mechanics.hyperelastic import neo_hookean
+from deformus_ros.pipeline import Simulator
+from deformus_ros.pose import tilted_pose_mm
+from deformus_ros.scene import load_scene
+
+YOUNG_PA, POISSON = 20e3, 0.45
+MU = YOUNG_PA / (2 * (1 + POISSON))
+LAMBDA = YOUNG_PA * POISSON / ((1 + POISSON) * (1 - 2 * POISSON))
+SIDE_M = 10e-3
+
+pytestmark = pytest.mark.usefixtures("isolated_fem_cache")
+
+
+def cube(order=1, n=3):
+    """A SIDE_M cube of tetrahedra (scikit-fem), its points and each point's DOFs."""
+    from skfem import MeshTet
+    mesh = MeshTet.init_tensor(*[np.linspace(0, SIDE_M, n + 1)] * 3)
+    points, elements = mesh.p.T, mesh.t.T
+    if order == 2:
+        points = np.vstack([points, mesh.p[:, mesh.edges].mean(axis=1).T])
+        elements = np.hstack([elements, mesh.nvertices + mesh.t2e.T])
+    point_dofs = np.arange(3 * len(points)).reshape(-1, 3)
+    model = neo_hookean(points, elements, point_dofs, order, np.full(len(elements), YOUNG_PA),
+                        np.full(len(elements), POISSON))
+    return model, points, point_dofs
+
+
+def solve_prescribed(model, prescribed_dofs, values, start):
+    """Newton with a direct solve: the given DOFs held at `values`, the others in equilibrium."""
+    u = start.copy()
+    u[prescribed_dofs] = values
+    free = np.setdiff1d(np.arange(model.n_dofs), prescribed_dofs)
+    for _ in range(30):
+        force, tangent, _, min_j = model.evaluate(u)
+        assert min_j > 0
+        if np.linalg.norm(force[free]) < 1e-13 * max(np.linalg.norm(force), 1e-300):
+            return u, force
+        u[free] -= spla.spsolve(tangent[free][:, free].tocsc(), force[free])
+    raise AssertionError("Newton did not converge")
+
+
+@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("strain", [0.2, 0.4])
+def test_uniaxial_compression_matches_the_closed_form(order, strain):
+    model, points, dofs = cube(order)
+    stretch = 1 - strain
+
+    def lateral_stress(lateral):  # P_xx of F = diag(lateral, lateral, stretch): zero on the free sides
+        return MU * (lateral - 1 / lateral) + LAMBDA * np.log(stretch * lateral ** 2) / lateral
+
+    lateral = scipy.optimize.brentq(lateral_stress, 0.5, 2.0, xtol=1e-15)
+    axial_stress = MU * (stretch - 1 / stretch) + LAMBDA * np.log(stretch * lateral ** 2) / stretch
+    # Symmetry planes x = 0, y = 0, z = 0 (rollers) and the top pressed down: a homogeneous uniaxial state.
+    on = {axis: np.isclose(points[:, axis], 0) for axis in range(3)}
+    top = np.isclose(points[:, 2], SIDE_M)
+    held = np.concatenate([dofs[on[0], 0], dofs[on[1], 1], dofs[on[2], 2], dofs[top, 2]])
+    values = np.concatenate([np.zeros(on[0].sum() + on[1].sum() + on[2].sum()), np.full(top.sum(), -strain * SIDE_M)])
+    start = np.zeros(model.n_dofs)
+    start[dofs[:, 2]] = -strain * points[:, 2]  # the axial part; the sides must find their own expansion
+    u, force = solve_prescribed(model, held, values, start)
+    far = np.isclose(points[:, 0], SIDE_M)
+    np.testing.assert_allclose(u[dofs[far, 0]], (lateral - 1) * SIDE_M, rtol=1e-10)
+    # The top's nodal reactions add up to the first Piola-Kirchhoff stress times the reference area.
+    np.testing.assert_allclose(force[dofs[top, 2]].sum(), axial_stress * SIDE_M ** 2, rtol=1e-10)
+    assert abs(axial_stress) > 0.2 * YOUNG_PA * strain  # a real load, not a vacuous comparison
+
+
+@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("shear", [0.2, 0.4])
+def test_simple_shear_matches_the_closed_form(order, shear):
+    model, points, dofs = cube(order)
+    boundary = np.any(np.isclose(points, 0) | np.isclose(points, SIDE_M), axis=1)
+    held = dofs[boundary].ravel()
+    affine = np.zeros_like(points)
+    affine[:, 0] = shear * points[:, 1]
+    start = affine.ravel() + 0.02 * SIDE_M * np.sin(1e3 * points).ravel()  # the interior must find it
+    u, force = solve_prescribed(model, held, affine[boundary].ravel(), start)
+    np.testing.assert_allclose(u[dofs].reshape(-1, 3), affine, atol=1e-12 * SIDE_M)
+    volume = SIDE_M ** 3
+    # Virtual work of the nodal forces on d u / d gamma = y e_x is P_xy V; closed form P_xy = mu gamma.
+    np.testing.assert_allclose(force[dofs[:, 0]] @ points[:, 1], MU * shear * volume, rtol=1e-10)
+    # Energy mu gamma^2 / 2 per volume (J = 1).
+    np.testing.assert_allclose(model.evaluate(u, tangent=False)[2], MU * shear ** 2 / 2 * volume, rtol=1e-10)
+
+
+def test_tangent_at_rest_is_the_linear_stiffness_and_consistent_away_from_it(scene_path):
+    scene = load_scene(scene_path, ["mesh.level=coarse"])
+    mechanics = fem.precompute(scene)
+    from deformus_ros.mechanics.hyperelastic import model_for
+    model = model_for(mechanics, scene)
+    _, tangent, energy, _ = model.evaluate(np.zeros(model.n_dofs))
+    assert energy == 0.0
+    assert abs(tangent - mechanics.stiffness).max() <= 1e-12 * abs(mechanics.stiffness).max()
+    rng = np.random.default_rng(0)
+    u, du = rng.normal(size=(2, model.n_dofs)) * [[1e-5], [1e-9]]
+    force, tangent, _, _ = model.evaluate(u)
+    difference = (model.evaluate(u + du, False)[0] - model.evaluate(u - du, False)[0]) / 2
+    assert np.linalg.norm(difference - tangent @ du) <= 1e-6 * np.linalg.norm(difference)
+
+
+@pytest.fixture(scope="module")
+def coarse(scene_path):
+    scene = load_scene(scene_path, ["mesh.level=coarse"])
+    return scene, fem.precompute(scene)
+
+
+def test_agrees_with_the_linear_model_at_small_indentation(coarse):
+    scene, mechanics = coarse
+    pose = tilted_pose_mm([0, 0, -0.2], 0.0)
+    bp = back_project(scene.probe, scene.box, pose)
+    linear = contact.solve_contact(mechanics, scene.probe, pose, bp, None)
+    large, _ = large_contact.solve_large_contact(mechanics, scene, pose, bp)
+    assert not large.problems
+    assert abs(large.normal_force_n / linear.normal_force_n - 1) < 0.01
+    vessel_top = np.array([[0.0, 0.0, -9e-3]])
+    from deformus_ros.mechanics.fields import displacement_at
+    shift = [displacement_at(mechanics, r.point_displacement_m, vessel_top)[0, 2] for r in (linear, large)]
+    assert abs(shift[1] / shift[0] - 1) < 0.01
+
+
+def test_a_deeper_frame_passes_every_check_and_a_warm_start_gives_the_same_solution(coarse):
+    scene, mechanics = coarse
+    pose = tilted_pose_mm([0, 0, -2.5], 0.0)
+    bp = back_project(scene.probe, scene.box, pose)
+    result, equilibrium = large_contact.solve_large_contact(mechanics, scene, pose, bp)
+    assert result.problems == [] and result.converged
+    assert result.min_det_f > 0 and result.max_penetration_m <= contact.PENETRATION_TOLERANCE_M
+    assert result.min_contact_pressure_pa >= 0 and np.all(np.isfinite(result.point_displacement_m))
+    assert large_contact.STAGE in result.stages and "friction" not in result.stages
+    linear = contact.solve_contact(mechanics, scene.probe, pose, bp, None)
+    assert result.normal_force_n > linear.normal_force_n  # neo-Hookean stiffens in compression
+    again, _ = large_contact.solve_large_contact(mechanics, scene, pose, bp, equilibrium)
+    assert abs(again.normal_force_n / result.normal_force_n - 1) < 1e-6
+
+
+def test_beyond_its_reach_the_model_refuses_clearly(coarse):
+    scene, mechanics = coarse
+    pose = tilted_pose_mm([0, 0, -30.0], 0.0)
+    bp = back_project(scene.probe, scene.box, pose)
+    with pytest.raises(contact.ContactError, match="indentation 30.00 mm exceeds"):
+        large_contact.solve_large_contact(mechanics, scene, pose, bp)
+
+
+def test_the_strain_measure_reads_a_homogeneous_strain_exactly(coarse):
+    _, mechanics = coarse
+    field = np.zeros_like(mechanics.points_m)
+    field[:, 2] = -0.15 * mechanics.points_m[:, 2]  # 15 % compression along z everywhere
+    assert averaged_principal_strain(mechanics, field) == pytest.approx(0.15, rel=1e-9)
+    assert averaged_principal_strain(mechanics, None) == 0.0
+
+
+def test_the_pipeline_runs_the_chosen_model_and_says_so(scene_path):
+    scene = load_scene(scene_path, ["mesh.level=coarse", "mechanics.model=neo_hookean"])
+    simulator = Simulator(scene)
+    deformation = simulator.deform(tilted_pose_mm([0, 0, -1.0], 0.0))
+    assert large_contact.STAGE in deformation.stage_seconds
+    assert "friction" not in deformation.stage_seconds and "contact" not in deformation.stage_seconds
+    linear = Simulator(load_scene(scene_path, ["mesh.level=coarse", "mechanics.model=linear"]))
+    assert large_contact.STAGE not in linear.deform(tilted_pose_mm([0, 0, -1.0], 0.0)).stage_seconds
