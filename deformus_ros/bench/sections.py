@@ -134,6 +134,11 @@ def mesh_levels(quick: bool):
     return mesh_level_rows(quick)
 
 
+def mechanics_models(quick: bool):
+    from .mechanics_models import mechanics_model_rows
+    return mechanics_model_rows(quick)
+
+
 def effects(quick: bool):
     from .effects import effect_rows
     return effect_rows(quick)
@@ -239,7 +244,8 @@ def dataset_throughput(quick: bool):
 SECTIONS = [("Scatterer map", scatterer_map), ("End-to-end frames", end_to_end),
             ("Scatterer density (paper Table 1)", density), ("Imaging presets", presets),
             ("Imaging cost scaling", imaging_scaling), ("pymust side by side", pymust),
-            ("Plane waves", plane_waves), ("FEM mesh level", mesh_levels), ("Effects", effects),
+            ("Plane waves", plane_waves), ("FEM mesh level", mesh_levels),
+            ("Mechanics models", mechanics_models), ("Effects", effects),
             ("Paper Table 2: uniformity", paper_table_2), ("Paper Fig. 2: vessel under indentation", paper_fig_2),
             ("Paper Fig. 3: elevational coherence", paper_fig_3), ("Paper Fig. 4: friction", paper_fig_4),
             ("Sweep: contact anywhere", sweep), ("Node latency", latency), ("Dataset on Ray", dataset_throughput)]

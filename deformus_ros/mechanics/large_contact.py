@@ -7,7 +7,7 @@ free: no friction), a node that penetrates joins, a node whose contact force pul
 from where the last solution was (the previous frame of a sequence, or first contact) in steps of at most
 LOAD_STEP_M, each solved to equilibrium, so the deepest frame starts from a nearby equilibrium.
 
-Each Newton step solves the tangent system restricted to the active constraints with conjugate gradients, preconditioned
+Each Newton step solves the tangent system restricted to the active constraints with MINRES (it may be indefinite far from equilibrium), preconditioned
 by the exact constrained solve of the *linear* stiffness (its factorisation and the tile's condensed
 compliance, both precomputed for the linear model): K_T changes every iteration but is never factorised.
 The step is shortened until no element inverts (J > 0 at every quadrature point).
@@ -45,7 +45,9 @@ RESIDUAL_TOLERANCE = 1e-7  # |projected residual| / |contact force|
 LOAD_BALANCE_TOLERANCE = 1e-6  # |contact force + support reaction| / |contact force|
 # Intermediate load steps only need to be a good start for the next one.
 INTERMEDIATE_RESIDUAL_TOLERANCE, INTERMEDIATE_PENETRATION_M = 1e-4, 1e-5
-KRYLOV_TOLERANCE = 1e-4
+# Each tangent solve is as accurate as the Newton iterate is close (Eisenstat-Walker): loose far from the
+# solution, tight near it, so Newton keeps its rate without paying for precision it throws away.
+KRYLOV_TOLERANCE_RANGE = (1e-6, 1e-2)
 MAX_KRYLOV_ITERATIONS = 200
 MIN_STEP_FRACTION = 2.0 ** -10
 # Deeper than this fraction of the phantom's depth the probe's fillet would press a third of the block
@@ -160,6 +162,8 @@ class _TileSolver:
         self.factor = mechanics.factorisation()
         n = len(tile.points)
         self.compliance4 = tile.compliance.reshape(n, 3, n, 3)
+        # Converts a constraint violation (m) into a force for the line search's merit.
+        self.stiffness_scale_n_m = float(mechanics.stiffness.diagonal()[self.tile_dofs].mean())
 
     # ---------------------------------------------------------------------------------- one load step
     def equilibrium(self, indenter: ProbeIndenter, u: np.ndarray, final: bool) -> tuple[np.ndarray, int]:
@@ -193,32 +197,49 @@ class _TileSolver:
             constrained[dofs] = required[active, None] * normal[active]
             curvature = _curvature_stiffness(indenter, x_ref[active] + u[dofs], np.maximum(multiplier[active], 0.0))
             rhs = -self._project(np.where(self.free, force + tangent @ constrained, 0.0), active, normal)
-            tangential = self._krylov(tangent, curvature, rhs, active, normal)
+            tolerance = KRYLOV_TOLERANCE_RANGE[1] if iteration == 1 else float(
+                np.clip(np.linalg.norm(residual) / scale, *KRYLOV_TOLERANCE_RANGE))
+            tangential = self._krylov(tangent, curvature, rhs, active, normal, tolerance)
             if tangential is None:  # far from equilibrium the curvature term can make the tangent indefinite
                 curvature = np.zeros_like(curvature)
-                tangential = self._krylov(tangent, curvature, rhs, active, normal)
+                tangential = self._krylov(tangent, curvature, rhs, active, normal, tolerance)
             if tangential is None:
                 raise ContactError(f"neo-Hookean contact: the tangent solve did not converge in "
-                                   f"{MAX_KRYLOV_ITERATIONS} conjugate-gradient iterations")
+                                   f"{MAX_KRYLOV_ITERATIONS} MINRES iterations")
             step = constrained + tangential
-            # The contact forces of the linearised problem: they decide which nodes pull.
-            linearised = (force + tangent @ step)[dofs] - np.einsum("iab,ib->ia", curvature, tangential[dofs])
-            multiplier = np.zeros(len(active))
-            multiplier[active] = np.einsum("ij,ij->i", linearised, normal[active])
-            u, force, tangent, distance, normal = self._line_search(indenter, u, step)
+            if iteration == 1:
+                distance = -required  # the violation the first step removes, as the merit sees it
+            merit = self._merit(force, distance, normal, active)
+            u, force, tangent, distance, normal = self._line_search(indenter, u, step, active, merit)
+            # An active node's contact force is the normal part of its internal force: the constraint takes
+            # up whatever the tissue pushes back with there. It decides which nodes pull.
+            multiplier = np.where(active, np.einsum("ij,ij->i", force[self.tile_dofs], normal), 0.0)
         raise ContactError(f"neo-Hookean contact did not converge in {MAX_NEWTON_ITERATIONS} Newton iterations "
                            f"(residual {np.linalg.norm(residual) / scale:.2g} of the contact force)")
 
-    def _line_search(self, indenter, u, step):
-        """The longest step in 1, 1/2, 1/4, ... that inverts no element."""
-        fraction = 1.0
+    def _merit(self, force, distance, normal, active) -> float:
+        """How far a state is from the solution for the current active set: the projected residual and the
+        constraint violation (active nodes off the probe, others inside it) as forces, squared."""
+        residual = self._project(np.where(self.free, force, 0.0), active, normal)
+        violation = np.concatenate([distance[active], np.minimum(distance[~active], 0.0)])
+        return float(residual @ residual + (self.stiffness_scale_n_m * np.linalg.norm(violation)) ** 2)
+
+    def _line_search(self, indenter, u, step, active, merit):
+        """The longest step in 1, 1/2, 1/4, ... that inverts no element and lowers the merit (the full step
+        is kept if nothing shorter lowers it: the active set may have changed under it)."""
+        fraction, fallback = 1.0, None
         while fraction >= MIN_STEP_FRACTION:
             trial = u + fraction * step
             trial_force, tangent, energy, min_j = self.model.evaluate(trial)
             if min_j > 0 and np.isfinite(energy):
                 distance, normal = indenter.closest(self.tile.points_m + trial[self.tile_dofs])
-                return trial, trial_force, tangent, distance, normal
+                state = trial, trial_force, tangent, distance, normal
+                if self._merit(trial_force, distance, normal, active) < (1 - 1e-4 * fraction) * merit:
+                    return state
+                fallback = fallback or state
             fraction /= 2
+        if fallback is not None:
+            return fallback
         raise ContactError(f"neo-Hookean contact: any step of the Newton update down to "
                            f"{MIN_STEP_FRACTION:.2g} of it would invert an element (min J "
                            f"{min_j:.3g}): the deformation is beyond the model's reach")
@@ -232,8 +253,8 @@ class _TileSolver:
         out[dofs] -= np.einsum("ij,ij->i", out[dofs], n)[:, None] * n
         return out
 
-    def _krylov(self, tangent, curvature, rhs, active, normal) -> np.ndarray | None:
-        """Solve P (K_T - lambda H) P v = rhs for v in the constrained space with conjugate gradients,
+    def _krylov(self, tangent, curvature, rhs, active, normal, tolerance) -> np.ndarray | None:
+        """Solve P (K_T - lambda H) P v = rhs for v in the constrained space with MINRES,
         preconditioned by the exact constrained solve of the linear stiffness. `curvature` (A x 3 x 3) is
         lambda H of each active node: its contact force times the Hessian of its distance to the probe, the
         term that lets a node slide around the rounded fillet at Newton's rate. None: no convergence."""
@@ -266,7 +287,7 @@ class _TileSolver:
 
         a = spla.LinearOperator((size, size), matvec=operator, dtype=float)
         m = spla.LinearOperator((size, size), matvec=precondition, dtype=float)
-        solution, info = spla.minres(a, rhs, rtol=KRYLOV_TOLERANCE, maxiter=MAX_KRYLOV_ITERATIONS, M=m)
+        solution, info = spla.minres(a, rhs, rtol=tolerance, maxiter=MAX_KRYLOV_ITERATIONS, M=m)
         if info != 0 or not np.all(np.isfinite(solution)):
             return None
         return self._project(np.where(free, solution, 0.0), active, normal)

@@ -1,0 +1,102 @@
+"""What large-strain accuracy costs in time: the linear model against the neo-Hookean one.
+
+    .venv/bin/python -m deformus_ros.bench.mechanics_models [--quick]   (also a section of `deformus bench`)
+
+Untilted, frictionless indentation of the default phantom over the vessel, deeper frame by frame as in a
+sequence (each neo-Hookean frame warm-started from the previous one). Per depth: each model's contact time
+(median of repeats for the linear model, whose frames are independent; the one warm-started solve for the
+neo-Hookean model), the probe's force, the vessel top's displacement, and their differences. A frame a model
+refuses shows the reason instead of numbers. Run with OPENBLAS_NUM_THREADS=1 on a shared machine.
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+if __name__ == "__main__":
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import time
+
+import numpy as np
+
+FULL_DEPTHS_MM = (0.5, 1, 2, 4, 8, 12)
+QUICK_DEPTHS_MM = (0.5, 2)
+
+
+def mechanics_model_rows(quick: bool):
+    from ..backprojection import back_project
+    from ..mechanics import assembly, contact, large_contact
+    from ..mechanics.fields import averaged_principal_strain, displacement_at
+    from ..paths import default_scene_path
+    from ..pose import tilted_pose_mm
+    from ..scene import load_scene
+
+    level = "coarse" if quick else "default"
+    scene = load_scene(default_scene_path(), [f"mesh.level={level}"])
+    mechanics = assembly.precompute(scene)
+    vessel = next(inc for inc in scene.inclusions if inc.name == "vessel")
+    vessel_top = np.array([[vessel.center_m[0], vessel.center_m[1], vessel.center_m[2] + vessel.outer_radius_m]])
+    start, rows = None, []
+    for depth_mm in (QUICK_DEPTHS_MM if quick else FULL_DEPTHS_MM):
+        pose = tilted_pose_mm((0, 0, -depth_mm))
+        projection = back_project(scene.probe, scene.box, pose)
+        row = {"indentation mm": float(depth_mm)}
+        linear = _timed(lambda: contact.solve_contact(mechanics, scene.probe, pose, projection, None),
+                        repeats=3)
+        if isinstance(linear[1], Exception) or linear[1].problems:
+            row["linear"] = _reason(linear[1])
+        else:
+            result = linear[1]
+            row.update({"linear s/frame": linear[0], "linear force N": result.normal_force_n,
+                        "linear vessel dz mm": displacement_at(mechanics, result.point_displacement_m,
+                                                               vessel_top)[0, 2] * 1e3,
+                        "linear strain (3 mm avg.)": averaged_principal_strain(mechanics,
+                                                                               result.point_displacement_m)})
+        large = _timed(lambda: large_contact.solve_large_contact(mechanics, scene, pose, projection, start),
+                       repeats=0)
+        if isinstance(large[1], Exception) or large[1][0].problems:
+            row["neo-Hookean"] = _reason(large[1] if isinstance(large[1], Exception) else large[1][0])
+            start = None
+        else:
+            result, start = large[1]
+            row.update({"neo-Hookean s/frame": large[0], "Newton iterations": result.iterations,
+                        "neo-Hookean force N": result.normal_force_n,
+                        "neo-Hookean vessel dz mm": displacement_at(mechanics, result.point_displacement_m,
+                                                                    vessel_top)[0, 2] * 1e3})
+            if "linear force N" in row:
+                row["force diff. %"] = 100 * (row["neo-Hookean force N"] / row["linear force N"] - 1)
+                row["vessel dz diff. mm"] = row["neo-Hookean vessel dz mm"] - row["linear vessel dz mm"]
+        rows.append(row)
+    notes = [f"Mesh level {level}, untilted probe over the vessel, frictionless; neo-Hookean frames are a "
+             "sequence (each warm-started from the one above), so their time includes the load steps from "
+             f"the previous depth ({large_contact.LOAD_STEP_M * 1e3:g} mm each). Target: <= 2 s per "
+             "neo-Hookean frame on the default mesh."]
+    return rows, notes
+
+
+def _timed(function, repeats: int):
+    """(median seconds, result) of 1 + repeats calls (the first untimed when repeats > 0); a refusal
+    (ContactError) is returned as the result."""
+    from ..mechanics.contact import ContactError
+    times, result = [], None
+    for _ in range(1 + repeats):
+        start = time.perf_counter()
+        try:
+            result = function()
+        except ContactError as e:  # a refusal is a result here, shown with its reason
+            return None, e
+        times.append(time.perf_counter() - start)
+    return float(np.median(times[1:] if repeats else times)), result
+
+
+def _reason(outcome) -> str:
+    text = str(outcome) if isinstance(outcome, Exception) else "; ".join(outcome.problems)
+    return "refused: " + text[:120]
+
+
+if __name__ == "__main__":
+    from . import markdown_table
+    rows, notes = mechanics_model_rows("--quick" in sys.argv)
+    print(markdown_table(rows))
+    print("\n".join(notes))
