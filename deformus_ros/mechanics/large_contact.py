@@ -7,10 +7,12 @@ free: no friction), a node that penetrates joins, a node whose contact force pul
 from where the last solution was (the previous frame of a sequence, or first contact) in steps of at most
 LOAD_STEP_M, each solved to equilibrium, so the deepest frame starts from a nearby equilibrium.
 
-Each Newton step solves the tangent system restricted to the active constraints with MINRES (it may be indefinite far from equilibrium), preconditioned
-by the exact constrained solve of the *linear* stiffness (its factorisation and the tile's condensed
-compliance, both precomputed for the linear model): K_T changes every iteration but is never factorised.
-The step is shortened until no element inverts (J > 0 at every quadrature point).
+Each Newton step solves the tangent system restricted to the active constraints with MINRES (it may be
+indefinite far from equilibrium), preconditioned by the exact constrained solve of the *linear* stiffness
+(its factorisation and the tile's condensed compliance, both precomputed for the linear model): K_T changes
+every iteration but is never factorised (the default mesh's factorisation takes seconds). The tangent includes
+the probe's curvature at each contact node. A step is shortened until no element inverts (J > 0 at every
+quadrature point) and a merit of residual and constraint violation falls.
 
 A solution is returned only when it is converged: the residual below RESIDUAL_TOLERANCE of the contact
 force, every active node on the probe within PENETRATION_TOLERANCE_M, no node inside it, no node pulling,
@@ -176,6 +178,7 @@ class _TileSolver:
         overlap, normal = indenter.project(x_ref + u[self.tile_dofs])
         active = overlap > -penetration_tolerance  # inside the probe, or on it (a warm start)
         required = np.where(active, overlap, 0.0) * (normal @ indenter.beam)
+        distance = -required  # the violation the first step removes, as the merit sees it
         multiplier = np.zeros(len(active))
         force, tangent, _, _ = self.model.evaluate(u)
         for iteration in range(1, MAX_NEWTON_ITERATIONS + 1):
@@ -207,8 +210,6 @@ class _TileSolver:
                 raise ContactError(f"neo-Hookean contact: the tangent solve did not converge in "
                                    f"{MAX_KRYLOV_ITERATIONS} MINRES iterations")
             step = constrained + tangential
-            if iteration == 1:
-                distance = -required  # the violation the first step removes, as the merit sees it
             merit = self._merit(force, distance, normal, active)
             u, force, tangent, distance, normal = self._line_search(indenter, u, step, active, merit)
             # An active node's contact force is the normal part of its internal force: the constraint takes
