@@ -2,8 +2,9 @@
 
     .venv/bin/python -m deformus_ros.bench.mechanics_models [--quick]   (also a section of `deformus bench`)
 
-Untilted, frictionless indentation of the default phantom over the vessel, deeper frame by frame as in a
-sequence (each neo-Hookean frame warm-started from the previous one). Per depth: each model's contact time
+Frictionless indentation of the default phantom over the vessel, deeper frame by frame as in a sequence
+(each neo-Hookean frame warm-started from the previous one): untilted, then the paper's sec. 3.2 sequence
+(30 deg tilt, 1-5 mm; not in --quick). Per depth: each model's contact time
 (median of repeats for the linear model, whose frames are independent; the one warm-started solve for the
 neo-Hookean model), the probe's force, the vessel top's displacement, and their differences. A frame a model
 refuses shows the reason instead of numbers. Run with OPENBLAS_NUM_THREADS=1 on a shared machine.
@@ -31,17 +32,23 @@ def mechanics_model_rows(quick: bool):
     from ..paths import default_scene_path
     from ..pose import tilted_pose_mm
     from ..scene import load_scene
+    from ..trajectory import paper_indentation_sequence
 
     level = "coarse" if quick else "default"
     scene = load_scene(default_scene_path(), [f"mesh.level={level}"])
     mechanics = assembly.precompute(scene)
     vessel = next(inc for inc in scene.inclusions if inc.name == "vessel")
     vessel_top = np.array([[vessel.center_m[0], vessel.center_m[1], vessel.center_m[2] + vessel.outer_radius_m]])
+    cases = [("untilted", tilted_pose_mm((0, 0, -depth_mm))) for depth_mm in
+             (QUICK_DEPTHS_MM if quick else FULL_DEPTHS_MM)]
+    if not quick:  # the paper's sec. 3.2 sequence: 30 deg tilt, 1-5 mm, hand jitter
+        cases += [("sec. 3.2, 30 deg", p.to_pose()) for p in paper_indentation_sequence(scene, frames=6)[1:]]
     start, rows = None, []
-    for depth_mm in (QUICK_DEPTHS_MM if quick else FULL_DEPTHS_MM):
-        pose = tilted_pose_mm((0, 0, -depth_mm))
+    for case, pose in cases:
         projection = back_project(scene.probe, scene.box, pose)
-        row = {"indentation mm": float(depth_mm)}
+        if rows and case != rows[-1]["case"]:
+            start = None  # a new sequence starts from first contact
+        row = {"case": case, "indentation mm": projection.indentation_m * 1e3}
         linear = _timed(lambda: contact.solve_contact(mechanics, scene.probe, pose, projection, None),
                         repeats=3)
         if isinstance(linear[1], Exception) or linear[1].problems:
@@ -68,7 +75,7 @@ def mechanics_model_rows(quick: bool):
                 row["force diff. %"] = 100 * (row["neo-Hookean force N"] / row["linear force N"] - 1)
                 row["vessel dz diff. mm"] = row["neo-Hookean vessel dz mm"] - row["linear vessel dz mm"]
         rows.append(row)
-    notes = [f"Mesh level {level}, untilted probe over the vessel, frictionless; neo-Hookean frames are a "
+    notes = [f"Mesh level {level}, probe over the vessel, frictionless; the neo-Hookean frames of a case are a "
              "sequence (each warm-started from the one above), so their time includes the load steps from "
              f"the previous depth ({large_contact.LOAD_STEP_M * 1e3:g} mm each). Target: <= 2 s per "
              "neo-Hookean frame on the default mesh."]
