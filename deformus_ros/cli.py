@@ -166,7 +166,9 @@ def cmd_demo(args) -> int:
         _print_stage_table(result.frames, result.warm_up_seconds)
     for i, f in zip(result.indices, result.frames):
         print(f"frame {i}: indentation {f.indentation_m * 1e3:.2f} mm, contact area {f.contact_area_m2 * 1e6:.0f} "
-              f"mm^2, max |u| {f.max_displacement_m * 1e3:.2f} mm, stages {', '.join(f.stages)}")
+              f"mm^2, max |u| {f.max_displacement_m * 1e3:.2f} mm, strain {f.strain:.2f}"
+              f"{' (beyond mechanics.linear_strain_limit)' if f.beyond_linear_limit else ''}, "
+              f"stages {', '.join(f.stages)}")
     print(f"{result.summary(len(poses))}; wrote {out / 'demo.mcap'}, {out / 'contact_sheet.png'}, "
           f"{out / 'demo.gif'}, {out / 'frames'}/")
     return _sequence_status(result)

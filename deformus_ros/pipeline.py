@@ -27,6 +27,8 @@ from .scene import PRESETS, Scene, SceneError
 
 # A pose whose probe-face centre is further than this from the phantom cannot be a scan of it.
 MAX_DISTANCE_FROM_PHANTOM_M = 0.05
+# The strain is measured over the elements under the contact nodes and this far beyond them.
+STRAIN_REGION_MARGIN_M = 5e-3
 # A beam tilted further than this from straight down (-z) does not look into the tissue.
 MAX_BEAM_TILT_DEG = 80.0
 
@@ -51,7 +53,9 @@ def resolve_effects(scene: Scene, in_contact: bool) -> Effects:
     deformation = decide("deformation", in_contact) and in_contact
     return Effects(
         deformation=deformation,
-        friction=deformation and decide("friction", not scene.friction.frictionless),
+        # The large-strain model is frictionless: friction never runs with it.
+        friction=(deformation and scene.mechanics.model != "neo_hookean"
+                  and decide("friction", not scene.friction.frictionless)),
         fov_expansion=deformation and decide("fov_expansion", True),
         elevation=decide("elevation", True),
         attenuation=decide("attenuation", scene.acquisition.attenuation_db_cm_mhz > 0),
@@ -81,6 +85,8 @@ class Frame:
     reference_pose: Pose
     effects: Effects
     displacement_at: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
+    strain: float = 0.0  # see Deformation.strain
+    beyond_linear_limit: bool = False  # see Deformation.beyond_linear_limit
 
     @property
     def total_seconds(self) -> float:
@@ -98,6 +104,10 @@ class Deformation:
     max_displacement_m: float  # largest |u| near the view
     max_displacement_per_axis_m: np.ndarray  # largest |u| along each probe axis near the view
     stage_seconds: dict[str, float] = field(default_factory=dict)
+    # Largest principal strain averaged over 3 mm cubes under the contact (mesh-independent; 0.2 = 20 %)
+    strain: float = 0.0
+    # A linear solution strained beyond the scene's mechanics.linear_strain_limit: flagged, not hidden
+    beyond_linear_limit: bool = False
 
 
 class Simulator:
@@ -111,10 +121,11 @@ class Simulator:
         self._mechanics = None
         self._last_contact = None  # (pose, friction on, contact result) of the last deformed frame
         self._contact_history = None  # where the skin sticks to the probe, from the last deformed frame
+        self._large_equilibrium = None  # the last neo-Hookean frame's solution: the next one starts there
 
     def forget_contact(self) -> None:
-        """Start a new sequence: no friction history, no contact solution to reuse."""
-        self._last_contact = self._contact_history = None
+        """Start a new sequence: no friction history, no contact solution to reuse or start from."""
+        self._last_contact = self._contact_history = self._large_equilibrium = None
 
     # -------------------------------------------------------------------------------------- set-up
     def prepare(self, deformation: bool = True) -> dict[str, float]:
@@ -162,6 +173,7 @@ class Simulator:
             with timer("fem_precompute"):
                 self.mechanics()
         from .mechanics import ContactError, displacement_at, displacement_bounds_in_box
+        from .mechanics.fields import averaged_principal_strain
         mechanics = self._mechanics
         try:
             contact = self._contact(pose, projection, effects, timer)
@@ -179,8 +191,14 @@ class Simulator:
         def displacement(points_m):
             return displacement_at(mechanics, field, points_m)
 
+        with timer("strain"):
+            touching = contact.surface_points_m[contact.active, :2]
+            strain = averaged_principal_strain(mechanics, field, within_xy_m=(
+                touching.min(axis=0) - STRAIN_REGION_MARGIN_M, touching.max(axis=0) + STRAIN_REGION_MARGIN_M))
+        linear = "contact_neo_hookean" not in contact.stages
         return Deformation(pose, projection, effects, contact, displacement, max_displacement, max_per_axis,
-                           timer.seconds)
+                           timer.seconds, strain,
+                           linear and strain > self.scene.mechanics.linear_strain_limit)
 
     def render(self, deformation: "Deformation") -> Frame:
         """The scatterers in view, moved by the deformation, imaged: the frame of `deformation.pose`."""
@@ -226,7 +244,8 @@ class Simulator:
             max_displacement_m=deformation.max_displacement_m,
             scatterers_probe_m=positions_probe, amplitudes=amplitudes, pose=pose,
             reference_pose=projection.reference_pose, effects=effects,
-            displacement_at=deformation.displacement_at)
+            displacement_at=deformation.displacement_at, strain=deformation.strain,
+            beyond_linear_limit=deformation.beyond_linear_limit)
 
     def _contact(self, pose: Pose, projection, effects: Effects, timer: "_StageTimer"):
         from .mechanics import contact as contact_mechanics
@@ -234,11 +253,23 @@ class Simulator:
         if last is not None and last[0].same_as(pose) and last[1] == effects.friction:
             timer.seconds["contact_reused"] = 0.0
             return last[2]
-        contact = contact_mechanics.solve_contact(self._mechanics, self.scene.probe, pose, projection,
-                                                  self.scene.friction if effects.friction else None,
-                                                  self._contact_history)
-        # The solve times its own steps: contact_prepare (a new tile), contact, friction, displacement_field.
-        timer.seconds.update(contact.stage_seconds)
+        model = self.scene.mechanics.model
+        contact = None
+        if model != "neo_hookean":
+            contact = contact_mechanics.solve_contact(self._mechanics, self.scene.probe, pose, projection,
+                                                      self.scene.friction if effects.friction else None,
+                                                      self._contact_history)
+            # The solve times its own steps: contact_prepare (a new tile), contact, friction, displacement_field.
+            timer.seconds.update(contact.stage_seconds)
+        # `auto` falls back to the large-strain model where the linear solution inverts elements: beyond the
+        # small-strain model's reach, where it would otherwise be refused. (Not at the strain limit itself: a
+        # neo-Hookean frame costs seconds, and the linear one is flagged there instead, see `deform`.)
+        if model == "neo_hookean" or (model == "auto" and contact.converged and not contact.min_det_f > 0.0):
+            from .mechanics.large_contact import solve_large_contact
+            # Frictionless (its stages list no `friction`), warm-started from the previous such frame.
+            contact, self._large_equilibrium = solve_large_contact(self._mechanics, self.scene, pose, projection,
+                                                                   self._large_equilibrium)
+            timer.seconds.update(contact.stage_seconds)
         if not contact.problems:  # a refused frame leaves the sequence's state as it was
             self._last_contact = (pose, effects.friction, contact)
             self._contact_history = contact.history

@@ -341,7 +341,12 @@ def frame_diagnostics(frame) -> dict[str, str]:
     values = {"stages": ",".join(frame.stages),
               "indentation_mm": f"{(frame.indentation_m or 0.0) * 1e3:.4f}",
               "max_displacement_mm": f"{(frame.max_displacement_m or 0.0) * 1e3:.4f}",
-              "contact_area_mm2": f"{(frame.contact_area_m2 or 0.0) * 1e6:.4f}"}
+              "contact_area_mm2": f"{(frame.contact_area_m2 or 0.0) * 1e6:.4f}",
+              # Which mechanics model ran, the strain it reached, and whether a linear frame went beyond the
+              # scene's mechanics.linear_strain_limit (flagged here, where the user sees it).
+              "mechanics_model": "neo_hookean" if "contact_neo_hookean" in frame.stages else "linear",
+              "strain": f"{getattr(frame, 'strain', 0.0):.4f}",
+              "beyond_linear_strain_limit": str(bool(getattr(frame, "beyond_linear_limit", False))).lower()}
     if frame.contact_force_n is None:
         values["contact_force_n"] = "none"
     else:

@@ -253,3 +253,15 @@ def test_a_frictionless_tilted_edge_pushes_straight_down(scene_path, simulator, 
     pose = reference.moved_to(reference.position_m + indentation_m * reference.beam_direction)
     force = frictionless.deform(pose).contact.contact_force_n
     assert force[2] < 0 and abs(force[0]) < 0.05 * np.linalg.norm(force)
+
+
+def test_every_frame_reports_its_strain_and_flags_a_linear_one_beyond_the_limit(simulator):
+    from deformus_ros.recording import frame_diagnostics
+    gentle, firm = (simulator.simulate(tilted_pose_mm([0, 0, -depth])) for depth in (1, 3))
+    limit = simulator.scene.mechanics.linear_strain_limit
+    assert 0 < gentle.strain < limit < firm.strain  # about 0.08 and 0.24 on the default mesh
+    assert not gentle.beyond_linear_limit and firm.beyond_linear_limit
+    assert "strain" in firm.stages
+    values = frame_diagnostics(firm)
+    assert values["mechanics_model"] == "linear" and values["beyond_linear_strain_limit"] == "true"
+    assert float(values["strain"]) == pytest.approx(firm.strain, abs=1e-4)
