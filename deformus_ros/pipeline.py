@@ -191,10 +191,12 @@ class Simulator:
         def displacement(points_m):
             return displacement_at(mechanics, field, points_m)
 
-        with timer("strain"):
-            touching = contact.surface_points_m[contact.active, :2]
-            strain = averaged_principal_strain(mechanics, field, within_xy_m=(
-                touching.min(axis=0) - STRAIN_REGION_MARGIN_M, touching.max(axis=0) + STRAIN_REGION_MARGIN_M))
+        strain = 0.0
+        touching = contact.surface_points_m[contact.active, :2]
+        if field is not None and len(touching):  # (a probe touching between nodes moves nothing)
+            with timer("strain"):
+                strain = averaged_principal_strain(mechanics, field, within_xy_m=(
+                    touching.min(axis=0) - STRAIN_REGION_MARGIN_M, touching.max(axis=0) + STRAIN_REGION_MARGIN_M))
         linear = "contact_neo_hookean" not in contact.stages
         return Deformation(pose, projection, effects, contact, displacement, max_displacement, max_per_axis,
                            timer.seconds, strain,

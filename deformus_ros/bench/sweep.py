@@ -21,12 +21,13 @@ def sweep_rows(quick: bool):
     from ..mechanics.condensation import TILE_PITCH_M
     from ..paths import default_scene_path
     from ..pipeline import Simulator
-    from ..pose import parse_pose_mm
+    from ..pose import PoseError, parse_pose_mm
     from ..scene import load_scene
     from ..sweep import freehand_sweep
 
     scene = load_scene(default_scene_path())
     simulator = Simulator(scene, "preview")
+    frictionless = Simulator(load_scene(default_scene_path(), ["effects.friction=off"]), "preview")
     simulator.prepare()
     length_mm = 6.0 if quick else 50.0
     poses = [p.to_pose() for p in freehand_sweep(scene, length_mm=length_mm)]
@@ -38,17 +39,25 @@ def sweep_rows(quick: bool):
         os.environ["DEFORMUS_CACHE"] = cold  # the stiffness is in memory; tiles are built from nothing
         simulator.mechanics()._runtime.pop("tiles", None)
         try:
-            for y in slide_mm:
-                deformation = simulator.deform(parse_pose_mm(f"0 {y:.3f} -3 0 1 0 0"))
+            for y in slide_mm:  # frictionless: the force's continuity across tiles, not friction's drag
+                deformation = frictionless.deform(parse_pose_mm(f"0 {y:.3f} -3 0 1 0 0"))
                 if "contact_prepare" in deformation.stage_seconds:
                     prepare_s.append(deformation.stage_seconds["contact_prepare"])
                 forces.append(float(np.linalg.norm(deformation.contact.contact_force_n)))
             for pose in poses:  # the sweep's own tiles, so that the timed pass below prepares nothing
-                simulator.deform(pose)
-            frames = []
+                try:
+                    simulator.deform(pose)
+                except PoseError:
+                    pass  # counted in the timed pass
+            simulator.forget_contact()
+            frames, refused = [], []
             for pose in poses:
                 start = time.perf_counter()
-                frame = simulator.simulate(pose)
+                try:
+                    frame = simulator.simulate(pose)
+                except PoseError as e:  # reported, like `demo --sweep` reports it
+                    refused.append(str(e))
+                    continue
                 frames.append((frame, time.perf_counter() - start))
         finally:
             if previous is None:
@@ -76,10 +85,13 @@ def sweep_rows(quick: bool):
             {"measure": "sweep frame imaging (preview), ms", "median": stage_ms["imaging"],
              "max": max(1e3 * f.stage_seconds.get("imaging", 0) for f, _ in frames), "count": len(frames),
              "target": ""},
-            {"measure": "force change between poses 0.5 mm apart at 3 mm, %",
+            {"measure": "sweep frames refused (with their reason, below)", "median": len(refused),
+             "max": len(refused), "count": len(poses), "target": "0"},
+            {"measure": "force change between poses 0.5 mm apart at 3 mm, frictionless, %",
              "median": 100 * float(np.median(jumps)), "max": 100 * float(jumps.max()), "count": len(jumps),
              "target": "< 2"}]
     notes = [f"Slide {slide_mm[0]:g}..{slide_mm[-1]:g} mm along the vessel; tiles change every "
              f"{TILE_PITCH_M * 1e3:g} mm; force {min(forces):.3f}..{max(forces):.3f} N.",
-             f"Sweep: {len(frames)} frames over {length_mm:g} mm with hand variability, preview preset."]
+             f"Sweep: {len(frames)} frames over {length_mm:g} mm with hand variability, preview preset, friction "
+             "carried from frame to frame."] + [f"Refused: {reason}" for reason in sorted(set(refused))]
     return rows, notes
