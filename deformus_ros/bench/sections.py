@@ -285,10 +285,10 @@ def plot_tradeoffs(results: dict, path) -> None:
     axes[2].set(title="plane waves: lumen CNR", ylabel="CNR")
     mesh = s["FEM mesh level"]["rows"]
     if mesh and "frame ms" in mesh[0]:
-        axes[3].plot([r["frame ms"] / 1e3 for r in mesh], [r["vessel diff. to finest mm"] for r in mesh], "o-")
+        axes[3].plot([r["frame ms"] / 1e3 for r in mesh], [100 * abs(r["force err."]) for r in mesh], "o")
         for r in mesh:
-            axes[3].annotate(r["level"], (r["frame ms"] / 1e3, r["vessel diff. to finest mm"]))
-    axes[3].set(title="mesh: vessel displacement error (mm)", ylabel="mm")
+            axes[3].annotate(r["mesh"], (r["frame ms"] / 1e3, 100 * abs(r["force err."])))
+    axes[3].set(title="mesh: force error against the reference (%)", ylabel="%")
     for ax in axes:
         ax.set_xscale("log")
         ax.set_xlabel("seconds per frame")
