@@ -263,10 +263,9 @@ class Simulator:
                                                       self._contact_history)
             # The solve times its own steps: contact_prepare (a new tile), contact, friction, displacement_field.
             timer.seconds.update(contact.stage_seconds)
-        # `auto` falls back to the large-strain model where the linear solution inverts elements: beyond the
-        # small-strain model's reach, where it would otherwise be refused. (Not at the strain limit itself: a
-        # neo-Hookean frame costs seconds, and the linear one is flagged there instead, see `deform`.)
-        if model == "neo_hookean" or (model == "auto" and contact.converged and not contact.min_det_f > 0.0):
+        # `auto` runs the linear model and flags a frame beyond its strain limit (see `deform`): a neo-Hookean
+        # frame costs 4-80 s, too slow to stand in for a refused or strained linear one in a live stream.
+        if model == "neo_hookean":
             from .mechanics.large_contact import solve_large_contact
             # Frictionless (its stages list no `friction`), warm-started from the previous such frame.
             contact, self._large_equilibrium = solve_large_contact(self._mechanics, self.scene, pose, projection,
