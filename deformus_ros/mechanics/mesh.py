@@ -23,7 +23,7 @@ from ..paths import cache_dir
 from ..scene import Scene, tissue_labels
 from .skin_mesh import onto_skin, signed_volumes, skin_error_m, tet_gamma
 
-MESH_FORMAT_VERSION = 4
+MESH_FORMAT_VERSION = 3
 # (element size under the top surface, element size far from it), metres. The probe can touch the top
 # anywhere, and everything the imaging sees lies below where it touches.
 LEVEL_SIZES_M = {"coarse": (2.5e-3, 12e-3), "default": (1.5e-3, 9e-3), "fine": (1.0e-3, 7e-3)}
@@ -141,15 +141,11 @@ def _generate(scene: Scene, embed_circles_m, refine_half_extent_m, key: str) -> 
         h_far = max(h_far, float(np.max(hi - lo)) / FAR_SIZE_FRACTION)
         refined = (hi[:2] if refine_half_extent_m is None
                    else np.minimum(np.asarray(refine_half_extent_m, dtype=float), hi[:2]))
-        walls = [] if on_skin else [tag for inc in scene.inclusions
-                                    for tag in inc.mesher_size_fields(gmsh.model.mesh.field, box, h_far)]
-        _grade_from_top(gmsh.model.mesh.field, refined, lo, hi, h_fine, h_far, rims, walls)
+        _grade_from_top(gmsh.model.mesh.field, refined, lo, hi, h_fine, h_far, rims)
         gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
         gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
         gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", ELEMENTS_PER_CIRCLE)
-        wall_sizes = [gmsh.model.mesh.field.getNumber(tag, "VIn") for tag in walls]
-        gmsh.option.setNumber("Mesh.OptimizeNetgen", 1 if walls else 0)  # slivers where the size steps down
-        gmsh.option.setNumber("Mesh.MeshSizeMin", min([h_fine / RIM_REFINEMENT] + wall_sizes))
+        gmsh.option.setNumber("Mesh.MeshSizeMin", h_fine / RIM_REFINEMENT)
         gmsh.option.setNumber("Mesh.MeshSizeMax", h_far)
         gmsh.option.setNumber("Mesh.Algorithm3D", 1)
         gmsh.option.setNumber("Mesh.Optimize", 1)
@@ -201,14 +197,13 @@ def _is_circle(gmsh, curve: int, circle) -> bool:
             and abs(xmax - (cx + r)) < slack and abs(ymin - (cy - r)) < slack and abs(ymax - (cy + r)) < slack)
 
 
-def _grade_from_top(field, refined_half_extent, lo, hi, h_fine: float, h_far: float, rims=(), extra=()) -> None:
+def _grade_from_top(field, refined_half_extent, lo, hi, h_fine: float, h_far: float, rims=()) -> None:
     """Element size h_fine under the refined part of the top (|x|, |y| <= `refined_half_extent`, down to
     REFINE_DEPTH_M), doubling every GRADING_LAYERS elements
     away from it, up to h_far: geometric grading, so a large block costs little beyond its refined part.
     Embedded circles (a flat punch's rim: a stress singularity the rounded probe does not have) get
-    RIM_REFINEMENT times smaller elements at the rim, graded back to h_fine over RIM_LAYERS fine sizes.
-    `extra`: the inclusions' own size fields (thin walls)."""
-    boxes, size, margin = list(extra), h_fine, 0.0
+    RIM_REFINEMENT times smaller elements at the rim, graded back to h_fine over RIM_LAYERS fine sizes."""
+    boxes, size, margin = [], h_fine, 0.0
     if rims:
         distance = field.add("Distance")
         field.setNumbers(distance, "CurvesList", list(rims))

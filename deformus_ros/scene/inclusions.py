@@ -36,11 +36,6 @@ class Inclusion(ABC):
         """gmsh OCC volumes of the inclusion; the mesher fragments the box with them (conforming mesh) and
         removes the pieces outside the box."""
 
-    def mesher_size_fields(self, field, box: Box, size_far_m: float) -> list[int]:
-        """gmsh size fields the inclusion needs beyond the mesher's own grading (a thin wall: elements small
-        enough for several across it); the mesher takes the smallest of all."""
-        return []
-
     @abstractmethod
     def volume_m3(self, box: Box) -> float:
         """The inclusion's volume as written, inside the box; overlaps with others are not subtracted."""
@@ -56,7 +51,6 @@ class Inclusion(ABC):
 
 # --------------------------------------------------------------------------------------------- analytic
 _CYLINDER, _HOLLOW_CYLINDER, _SPHERE, _ELLIPSOID, _LAYER = range(5)
-WALL_ELEMENTS = 2  # elements across a tube's wall, at least
 
 
 class _Analytic(Inclusion):
@@ -145,27 +139,6 @@ class HollowCylinder(Cylinder):
     @property
     def radii_m(self) -> tuple[float, ...]:
         return (self.outer_radius_m, self.inner_radius_m)
-
-    def mesher_size_fields(self, field, box, size_far_m):
-        """The wall, out to its outer radius, meshed with WALL_ELEMENTS elements across its thickness: one
-        linear element across a wall is far too stiff in bending, and the lumen would not squeeze."""
-        thickness = self.outer_radius_m - self.inner_radius_m
-        axis = np.asarray(self.axis) * min(self.length_m, 3 * float(np.linalg.norm(box.upper_m - box.lower_m))) / 2
-        tag = field.add("Cylinder")
-        field.setNumber(tag, "Radius", self.outer_radius_m)
-        for name, value in zip("XYZ", self.center_m):
-            field.setNumber(tag, f"{name}Center", value)
-        for name, value in zip("XYZ", axis):  # the field spans the centre +- this vector
-            field.setNumber(tag, f"{name}Axis", value)
-        field.setNumber(tag, "VIn", thickness / WALL_ELEMENTS)
-        field.setNumber(tag, "VOut", size_far_m)
-        # Graded out over one wall thickness (twice the size): a sudden step in size leaves slivers.
-        outside = field.add("Cylinder")
-        for name in ("XCenter", "YCenter", "ZCenter", "XAxis", "YAxis", "ZAxis", "VOut"):
-            field.setNumber(outside, name, field.getNumber(tag, name))
-        field.setNumber(outside, "Radius", self.outer_radius_m + thickness)
-        field.setNumber(outside, "VIn", 2 * thickness / WALL_ELEMENTS)
-        return [tag, outside]
 
     def _row(self, label_of):
         return _row(_HOLLOW_CYLINDER, label_of(self.tissue), self.center_m, self.axis, self.length_m / 2,
