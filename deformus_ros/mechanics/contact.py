@@ -194,6 +194,16 @@ class _ActiveSet:
     switches: np.ndarray | None = None  # (B,) how often each node went from slip back to stick in this stage
 
 
+def reachable_region(mechanics: Mechanics, indenter) -> tuple[np.ndarray, np.ndarray] | None:
+    """The x-y box of the top-surface nodes within CANDIDATE_GAP_M (along the beam) of the indenter: what
+    a contact tile must cover. None when no node is in reach."""
+    top = mechanics.top_points_m
+    reachable = indenter.project(top)[0] > -CANDIDATE_GAP_M
+    if not reachable.any():
+        return None
+    return top[reachable, :2].min(axis=0), top[reachable, :2].max(axis=0)
+
+
 def solve_indenter(mechanics: Mechanics, indenter, rigid_displacement, indentation_m: float,
                    friction: Friction | None, history: ContactHistory | None = None) -> ContactResult:
     """The contact solve for any convex rigid indenter moved by `rigid_displacement` (points -> displacement,
@@ -206,11 +216,10 @@ def solve_indenter(mechanics: Mechanics, indenter, rigid_displacement, indentati
     """
     timings: dict[str, float] = {}
     top = mechanics.top_points_m
-    overlap, _ = indenter.project(top)
-    reachable = overlap > -CANDIDATE_GAP_M
-    if not reachable.any():  # touching between nodes: nothing of the mesh is in reach
+    region = reachable_region(mechanics, indenter)
+    if region is None:  # touching between nodes: nothing of the mesh is in reach
         return _no_contact(True, float(indentation_m))
-    lower, upper = top[reachable, :2].min(axis=0), top[reachable, :2].max(axis=0)
+    lower, upper = region
     for _ in range(MAX_TILE_ATTEMPTS):
         start = time.perf_counter()
         tile, prepared = contact_tile(mechanics, lower, upper)

@@ -35,8 +35,8 @@ from ..pose import Pose
 from ..scene import Probe, Scene
 from .assembly import Mechanics
 from .condensation import TILE_MARGIN_M, contact_tile
-from .contact import (CANDIDATE_GAP_M, MAX_TILE_ATTEMPTS, PENETRATION_TOLERANCE_M, ContactError, ContactResult,
-                      ProbeIndenter)
+from .contact import (MAX_TILE_ATTEMPTS, PENETRATION_TOLERANCE_M, ContactError, ContactResult,
+                      ProbeIndenter, reachable_region)
 from .fields import deformation_gradient_det
 from .hyperelastic import NeoHookean, model_for
 
@@ -84,11 +84,10 @@ def solve_large_contact(mechanics: Mechanics, scene: Scene, pose: Pose, back_pro
         start = Equilibrium(back_projection.reference_pose, np.zeros(model.n_dofs))
     indenter = ProbeIndenter(scene.probe, pose)
     top = mechanics.top_points_m
-    overlap, _ = indenter.project(top)
-    reachable = overlap > -CANDIDATE_GAP_M
-    if not reachable.any():
+    region = reachable_region(mechanics, indenter)
+    if region is None:
         raise ContactError("neo-Hookean contact: no top-surface node lies under the probe")
-    lower, upper = top[reachable, :2].min(axis=0), top[reachable, :2].max(axis=0)
+    lower, upper = region
     for _ in range(MAX_TILE_ATTEMPTS):
         clock = time.perf_counter()
         tile, prepared = contact_tile(mechanics, lower, upper)
