@@ -66,7 +66,7 @@ def run(quick: bool) -> tuple[list[dict], list[str]]:
     import numba
     import ray
     preset = "preview" if quick else "fast"
-    trajectories, frames, rounds = (6, 3, 1) if quick else (6, 5, 2)
+    trajectories, frames, rounds = (6, 3, 1) if quick else (6, 5, 3)
     scene = load_scene(default_scene_path(), ["mesh.level=coarse"] if quick else [])
     # Equal sweeps: 2 mm at 10 mm/s, (frames - 1) intervals in 0.2 s.
     distribution = load_distribution(overrides=["path_length_mm=[2,2]", "speed_mm_s=[10,10]",
@@ -125,7 +125,8 @@ def run(quick: bool) -> tuple[list[dict], list[str]]:
         f"{serial_per_frame - frame_per_frame:.3f} s a frame (the fresh simulator, the MCAP, the index rows). "
         f"The engine (dispatch, transfer, atomic writes, idle: one worker's wall time a frame minus its time in "
         f"simulate_trajectory) adds {overhead * 1e3:.1f} ms a frame (median of rounds) = "
-        f"{100 * overhead / frame_per_frame:.1f} % of a frame. 2 workers / 1 worker: {speed_ups}.",
+        f"{100 * overhead / frame_per_frame:.1f} % of a frame. 2 workers / 1 worker: {speed_ups}, median "
+        f"{float(np.median(speed_ups)):.2f}.",
         f"CPU load average (1 min) {load_start[0]:.2f} at the start, {load_end[0]:.2f} at the end, on "
         f"{len(os.sched_getaffinity(0))} cores: other processes share them, which lowers the 2-worker speed-up. "
         "Linux shares the CPU fairly between sessions (autogroups), not processes: with other sessions busy, "

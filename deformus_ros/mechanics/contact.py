@@ -28,6 +28,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from ..backprojection import BackProjection, lower_surface, probe_surface_projection
@@ -410,34 +411,84 @@ def _solve_linear(block: np.ndarray, x: np.ndarray, s: _ActiveSet, active: np.nd
     compliance among the contact nodes, (A, 3, A, 3)."""
     normal = s.normal[active]
     stuck = s.stick[active]
-    held, free = np.flatnonzero(stuck), np.flatnonzero(~stuck)
-    if friction is None:
-        friction_force = np.zeros((len(free), 3))
-    else:
-        slipping = ~s.grazing[active[free]]
-        friction_force = (s.slip_force[active[free]] * slipping)[:, None] * s.slip_direction[active[free]]
-    c_hh, c_hf = block[held][:, :, held], block[held][:, :, free]
-    c_ff = block[free][:, :, free]
-    n_held, n_free = 3 * len(held), len(free)
-    matrix = np.empty((n_held + n_free, n_held + n_free))
-    matrix[:n_held, :n_held] = c_hh.reshape(n_held, n_held)
-    matrix[:n_held, n_held:] = np.einsum("iajb,jb->iaj", c_hf, normal[free]).reshape(n_held, n_free)
-    matrix[n_held:, :n_held] = matrix[:n_held, n_held:].T
-    matrix[n_held:, n_held:] = np.einsum("ia,iajb,jb->ij", normal[free], c_ff, normal[free])
-    anchored = active[held]
-    held_displacement = (s.required[anchored, None] * normal[held]
-                         + _tangential(s.targets[anchored] - x[anchored], normal[held]) if len(held) else
-                         np.zeros((0, 3)))
-    rhs = np.concatenate([
-        held_displacement.ravel() - np.einsum("iajb,jb->ia", c_hf, friction_force).ravel(),
-        s.required[active[free]] - np.einsum("ia,iajb,jb->i", normal[free], c_ff, friction_force)])
+    required = s.required[active]
+    held_displacement = np.zeros((len(active), 3))
+    if stuck.any():
+        anchored = active[stuck]
+        held_displacement[stuck] = (required[stuck, None] * normal[stuck]
+                                    + _tangential(s.targets[anchored] - x[anchored], normal[stuck]))
+    friction_force = np.zeros((len(active), 3))
+    if friction is not None:
+        slipping = ~stuck & ~s.grazing[active]
+        friction_force[slipping] = s.slip_force[active[slipping], None] * s.slip_direction[active[slipping]]
+    forces, normal_force = _held_and_normal_forces(np.ascontiguousarray(block), normal, stuck, required,
+                                                   held_displacement, friction_force)
+    s.forces[active] = forces
+    s.normal_force[active] = normal_force
+
+
+@numba.njit(cache=True)
+def _held_and_normal_forces(block, normal, stuck, required, held_displacement, friction_force):
+    """The system of `_solve_linear`: unknowns are the 3 force components of each sticking node and the
+    normal force lambda of each other node; its rows hold a sticking node at `held_displacement` and the
+    others at `required` along their normal, the known friction forces' displacement moved to the right."""
+    n_nodes = stuck.shape[0]
+    offset = np.empty(n_nodes, np.int64)
+    size = 0
+    for i in range(n_nodes):
+        offset[i] = size
+        size += 3 if stuck[i] else 1
+    matrix = np.zeros((size, size))
+    rhs = np.zeros(size)
+    from_friction = np.zeros(3)
+    for i in range(n_nodes):
+        from_friction[:] = 0.0
+        for j in range(n_nodes):
+            for a in range(3):
+                for b in range(3):
+                    from_friction[a] += block[i, a, j, b] * friction_force[j, b]
+        oi = offset[i]
+        if stuck[i]:
+            for a in range(3):
+                rhs[oi + a] = held_displacement[i, a] - from_friction[a]
+        else:
+            rhs[oi] = required[i] - (normal[i, 0] * from_friction[0] + normal[i, 1] * from_friction[1]
+                                     + normal[i, 2] * from_friction[2])
+        for j in range(n_nodes):
+            oj = offset[j]
+            if stuck[i] and stuck[j]:
+                for a in range(3):
+                    for b in range(3):
+                        matrix[oi + a, oj + b] = block[i, a, j, b]
+            elif stuck[i]:
+                for a in range(3):
+                    matrix[oi + a, oj] = (block[i, a, j, 0] * normal[j, 0] + block[i, a, j, 1] * normal[j, 1]
+                                          + block[i, a, j, 2] * normal[j, 2])
+            elif stuck[j]:
+                for b in range(3):
+                    matrix[oi, oj + b] = (normal[i, 0] * block[i, 0, j, b] + normal[i, 1] * block[i, 1, j, b]
+                                          + normal[i, 2] * block[i, 2, j, b])
+            else:
+                value = 0.0
+                for a in range(3):
+                    for b in range(3):
+                        value += normal[i, a] * block[i, a, j, b] * normal[j, b]
+                matrix[oi, oj] = value
     solution = np.linalg.solve(matrix, rhs)
-    held_forces = solution[:n_held].reshape(-1, 3)
-    lam = solution[n_held:]
-    s.forces[anchored] = held_forces
-    s.forces[active[free]] = lam[:, None] * normal[free] + friction_force
-    s.normal_force[anchored] = np.einsum("ij,ij->i", held_forces, normal[held])
-    s.normal_force[active[free]] = lam
+    forces = np.empty((n_nodes, 3))
+    normal_force = np.empty(n_nodes)
+    for i in range(n_nodes):
+        oi = offset[i]
+        if stuck[i]:
+            for a in range(3):
+                forces[i, a] = solution[oi + a]
+        else:
+            for a in range(3):
+                forces[i, a] = solution[oi] * normal[i, a] + friction_force[i, a]
+        normal_force[i] = forces[i, 0] * normal[i, 0] + forces[i, 1] * normal[i, 1] + forces[i, 2] * normal[i, 2]
+        if not stuck[i]:
+            normal_force[i] = solution[oi]
+    return forces, normal_force
 
 
 def element_det_f(mechanics: Mechanics, result: ContactResult) -> np.ndarray:

@@ -62,21 +62,30 @@ def deformation_gradient_det(mechanics: Mechanics, point_displacement_m: np.ndar
     return smallest
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, parallel=True)
 def _p1_det_f(u, elements, inverse_jacobian):
     out = np.empty(elements.shape[0])
-    f = np.empty((3, 3))
-    for e in range(elements.shape[0]):
-        for c in range(3):
-            for d in range(3):
-                # grad lambda_k = row k-1 of J^-1 (k = 1..3); grad lambda_0 = -(their sum)
-                g = 0.0
-                for k in range(3):
-                    g += (u[elements[e, k + 1], c] - u[elements[e, 0], c]) * inverse_jacobian[e, k, d]
-                f[c, d] = g + (1.0 if c == d else 0.0)
-        out[e] = (f[0, 0] * (f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1])
-                  - f[0, 1] * (f[1, 0] * f[2, 2] - f[1, 2] * f[2, 0])
-                  + f[0, 2] * (f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0]))
+    for e in numba.prange(elements.shape[0]):
+        # F = I + sum_k (u_k - u_0) (x) grad lambda_k, grad lambda_k = row k-1 of J^-1 (k = 1..3)
+        f00 = f01 = f02 = f10 = f11 = f12 = f20 = f21 = f22 = 0.0
+        for k in range(3):
+            du0 = u[elements[e, k + 1], 0] - u[elements[e, 0], 0]
+            du1 = u[elements[e, k + 1], 1] - u[elements[e, 0], 1]
+            du2 = u[elements[e, k + 1], 2] - u[elements[e, 0], 2]
+            g0, g1, g2 = inverse_jacobian[e, k, 0], inverse_jacobian[e, k, 1], inverse_jacobian[e, k, 2]
+            f00 += du0 * g0
+            f01 += du0 * g1
+            f02 += du0 * g2
+            f10 += du1 * g0
+            f11 += du1 * g1
+            f12 += du1 * g2
+            f20 += du2 * g0
+            f21 += du2 * g1
+            f22 += du2 * g2
+        f00 += 1.0
+        f11 += 1.0
+        f22 += 1.0
+        out[e] = (f00 * (f11 * f22 - f12 * f21) - f01 * (f10 * f22 - f12 * f20) + f02 * (f10 * f21 - f11 * f20))
     return out
 
 
@@ -207,13 +216,27 @@ def displacement_at(mechanics: Mechanics, point_displacement_m: np.ndarray | Non
     undeformed surface, outside the phantom -- are NaN: the caller drops them. Pass a `locate_points` result
     to skip the search for points located before."""
     location = location if location is not None else locate_points(mechanics, points_m)
-    inside = location.element >= 0
-    out = np.full((len(location.element), 3), np.nan)
     if point_displacement_m is None:
-        out[inside] = 0.0
+        out = np.full((len(location.element), 3), np.nan)
+        out[location.element >= 0] = 0.0
         return out
-    nodes = mechanics.element_points[location.element[inside]]
-    out[inside] = np.einsum("nk,nkc->nc", location.shape_values[inside], point_displacement_m[nodes])
+    return _interpolate(location.element, location.shape_values, mechanics.element_points,
+                        np.ascontiguousarray(point_displacement_m, dtype=float))
+
+
+@numba.njit(cache=True, parallel=True)
+def _interpolate(element, shape_values, element_points, point_values):
+    """sum_k N_k(x) u_k over each point's element; NaN for points in no element."""
+    out = np.full((element.shape[0], 3), np.nan)
+    for p in numba.prange(element.shape[0]):
+        e = element[p]
+        if e < 0:
+            continue
+        for c in range(3):
+            value = 0.0
+            for k in range(shape_values.shape[1]):
+                value += shape_values[p, k] * point_values[element_points[e, k], c]
+            out[p, c] = value
     return out
 
 
@@ -248,42 +271,96 @@ def averaged_principal_strain(mechanics: Mechanics, point_displacement_m: np.nda
     through the whole depth (a frame's contact tile: where the probe strains the tissue)."""
     if point_displacement_m is None:
         return 0.0
-    _, inverse_jacobian = element_gradients(mechanics)
-    elements = slice(None)
-    if within_xy_m is not None:
-        if "centroid_xy" not in mechanics._runtime:
-            mechanics._runtime["centroid_xy"] = mechanics.points_m[mechanics.element_points[:, :4]].mean(axis=1)[:, :2]
-        centroid = mechanics._runtime["centroid_xy"]
-        elements = np.flatnonzero(np.all((centroid >= within_xy_m[0]) & (centroid <= within_xy_m[1]), axis=1))
-    inverse_jacobian = inverse_jacobian[elements]
-    grad_bary = np.concatenate([-inverse_jacobian.sum(axis=1, keepdims=True), inverse_jacobian], axis=1)
-    u = point_displacement_m[mechanics.element_points[elements]]
-    if mechanics.order == 1:
-        grad_u = np.einsum("mkc,mkd->mcd", u, grad_bary)
-    else:  # at the centroid, where the vertex functions' gradients vanish and each edge's is grad(l_a + l_b)
-        grad_u = np.einsum("mjc,mjd->mcd", u[:, 4:], np.stack([grad_bary[:, a] + grad_bary[:, b]
-                                                             for a, b in P2_LOCAL_EDGES], axis=1))
-    strain = 0.5 * (grad_u + np.transpose(grad_u, (0, 2, 1)))
-    vertices = mechanics.points_m[mechanics.element_points[elements, :4]]
-    volume = np.abs(np.linalg.det(np.transpose(vertices[:, 1:] - vertices[:, :1], (0, 2, 1)))) / 6
-    cell = averaging_length_m / 2
-    index = np.floor(vertices.mean(axis=1) / cell).astype(np.int64)
-    index -= index.min(axis=0)
-    shape = tuple(index.max(axis=0) + 2)
-    flat = np.ravel_multi_index(index.T, shape)
-    n_cells = int(np.prod(shape))
-    weighted = np.stack([np.bincount(flat, volume * strain[:, i, j], n_cells) for i, j in
-                         ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))], axis=1).reshape(*shape, 6)
-    filled = np.bincount(flat, volume, n_cells).reshape(shape)
-
-    def cube_sum(a):  # sum over the 2 x 2 x 2 cells that make one averaging cube
-        return sum(a[i:a.shape[0] - 1 + i, j:a.shape[1] - 1 + j, k:a.shape[2] - 1 + k]
-                   for i in (0, 1) for j in (0, 1) for k in (0, 1))
-
-    tissue = cube_sum(filled)
-    full = tissue >= 0.5 * averaging_length_m ** 3
-    if not full.any():
+    centroid, volume, nodes, gradient = _centroid_strain_operators(mechanics)
+    if within_xy_m is None:
+        elements = np.arange(len(volume))
+    else:
+        elements = np.flatnonzero(np.all((centroid[:, :2] >= within_xy_m[0]) & (centroid[:, :2] <= within_xy_m[1]),
+                                         axis=1))
+    if not len(elements):
         return 0.0
-    mean = cube_sum(weighted)[full] / tissue[full, None]
-    tensors = mean[:, [0, 3, 4, 3, 1, 5, 4, 5, 2]].reshape(-1, 3, 3)
-    return float(np.abs(np.linalg.eigvalsh(tensors)).max())
+    cell = averaging_length_m / 2
+    index = np.floor(centroid[elements] / cell).astype(np.int64)
+    index -= index.min(axis=0)
+    return float(_largest_cube_strain(elements, index, nodes, gradient, volume,
+                                      np.ascontiguousarray(point_displacement_m, dtype=float),
+                                      0.5 * averaging_length_m ** 3))
+
+
+def _centroid_strain_operators(mechanics: Mechanics):
+    """Per element (cached): centroid (M, 3), volume (M,), and grad u at the centroid as a sum over local
+    nodes, nodes (M, K) with gradients (M, K, 3): P1 its vertices; P2 its edge nodes, whose functions'
+    gradients at the centroid are grad(l_a + l_b) while the vertex functions' vanish there."""
+    if "centroid_strain" not in mechanics._runtime:
+        _, inverse_jacobian = element_gradients(mechanics)
+        grad_bary = np.concatenate([-inverse_jacobian.sum(axis=1, keepdims=True), inverse_jacobian], axis=1)
+        vertices = mechanics.points_m[mechanics.element_points[:, :4]]
+        volume = np.abs(np.linalg.det(np.transpose(vertices[:, 1:] - vertices[:, :1], (0, 2, 1)))) / 6
+        if mechanics.order == 1:
+            nodes, gradient = mechanics.element_points[:, :4], grad_bary
+        else:
+            nodes = mechanics.element_points[:, 4:]
+            gradient = np.stack([grad_bary[:, a] + grad_bary[:, b] for a, b in P2_LOCAL_EDGES], axis=1)
+        mechanics._runtime["centroid_strain"] = (vertices.mean(axis=1), volume, np.ascontiguousarray(nodes),
+                                                 np.ascontiguousarray(gradient))
+    return mechanics._runtime["centroid_strain"]
+
+
+@numba.njit(cache=True)
+def _largest_cube_strain(elements, index, nodes, gradient, volume, u, least_tissue_m3):
+    """Volume-averaged strain tensor per cube of 2 x 2 x 2 cells (cells indexed by `index`, per element),
+    over cubes holding at least `least_tissue_m3` of tissue; returns the largest |principal strain|."""
+    shape = np.zeros(3, np.int64)
+    for d in range(3):
+        shape[d] = index[:, d].max() + 2
+    weighted = np.zeros((shape[0], shape[1], shape[2], 6))
+    filled = np.zeros((shape[0], shape[1], shape[2]))
+    grad_u = np.zeros((3, 3))
+    for m in range(elements.shape[0]):
+        e = elements[m]
+        grad_u[:] = 0.0
+        for k in range(nodes.shape[1]):
+            for c in range(3):
+                for d in range(3):
+                    grad_u[c, d] += u[nodes[e, k], c] * gradient[e, k, d]
+        i, j, k = index[m, 0], index[m, 1], index[m, 2]
+        v = volume[e]
+        weighted[i, j, k, 0] += v * grad_u[0, 0]
+        weighted[i, j, k, 1] += v * grad_u[1, 1]
+        weighted[i, j, k, 2] += v * grad_u[2, 2]
+        weighted[i, j, k, 3] += v * 0.5 * (grad_u[0, 1] + grad_u[1, 0])
+        weighted[i, j, k, 4] += v * 0.5 * (grad_u[0, 2] + grad_u[2, 0])
+        weighted[i, j, k, 5] += v * 0.5 * (grad_u[1, 2] + grad_u[2, 1])
+        filled[i, j, k] += v
+    largest = 0.0
+    mean = np.zeros(6)
+    for i in range(shape[0] - 1):
+        for j in range(shape[1] - 1):
+            for k in range(shape[2] - 1):
+                tissue = 0.0
+                mean[:] = 0.0
+                for a in range(2):
+                    for b in range(2):
+                        for c in range(2):
+                            tissue += filled[i + a, j + b, k + c]
+                            mean += weighted[i + a, j + b, k + c]
+                if tissue < least_tissue_m3:
+                    continue
+                largest = max(largest, _largest_symmetric_eigenvalue(mean / tissue))
+    return largest
+
+
+@numba.njit(cache=True)
+def _largest_symmetric_eigenvalue(t):
+    """max |eigenvalue| of the symmetric 3 x 3 tensor (xx, yy, zz, xy, xz, yz), in closed form."""
+    off = t[3] * t[3] + t[4] * t[4] + t[5] * t[5]
+    q = (t[0] + t[1] + t[2]) / 3
+    p2 = (t[0] - q) ** 2 + (t[1] - q) ** 2 + (t[2] - q) ** 2 + 2 * off
+    if p2 <= 1e-300:
+        return abs(q)
+    p = np.sqrt(p2 / 6)
+    b0, b1, b2 = (t[0] - q) / p, (t[1] - q) / p, (t[2] - q) / p
+    b3, b4, b5 = t[3] / p, t[4] / p, t[5] / p
+    r = 0.5 * (b0 * (b1 * b2 - b5 * b5) - b3 * (b3 * b2 - b5 * b4) + b4 * (b3 * b5 - b1 * b4))
+    phi = np.arccos(min(1.0, max(-1.0, r))) / 3
+    return max(abs(q + 2 * p * np.cos(phi)), abs(q + 2 * p * np.cos(phi + 2 * np.pi / 3)))
