@@ -116,3 +116,37 @@ def test_the_simulator_carries_friction_through_a_sequence(scene_path, coarse):
     simulator.deform(first)
     simulator.deform(tilted_pose_mm((0, 0, 3)))
     assert np.array_equal(simulator.deform(second).contact.contact_force_n, fresh)
+
+
+
+@pytest.fixture(scope="module")
+def default_simulator(scene_path):
+    return Simulator(load_scene(scene_path), "preview")
+
+
+def _slide_along_elevation(simulator, stop_mm):
+    """Untilted at 2 mm, 0.5 mm steps along y on the default mesh: (lateral force, stuck nodes) per frame."""
+    simulator.forget_contact()
+    forces, stuck = [], []
+    for y_mm in np.arange(0.0, stop_mm + 1e-9, 0.5):
+        contact_result = simulator.deform(tilted_pose_mm((0, y_mm, -2))).contact  # refused: PoseError
+        forces.append(contact_result.contact_force_n[1])
+        stuck.append(int(contact_result.stick.sum()))
+    return np.array(forces), np.array(stuck)
+
+
+def test_a_slide_along_the_elevation_converges_through_full_slip(default_simulator):
+    """Along the 5 mm elevation the whole contact comes to slip within a few steps. Nothing then holds it
+    sideways but the probe's end fillets, and the slip directions' fixed point is unstable (they flipped
+    for ever between two sides before their turns were relaxed): every frame must converge."""
+    forces, stuck = _slide_along_elevation(default_simulator, 2.5)
+    assert stuck[-1] == 0, stuck
+    assert np.all(np.diff(forces) > 0) and forces[-1] > 0.25, forces
+
+
+@pytest.mark.xfail(strict=True, reason="open (issue 11): after full slip along the elevation the next frame's "
+                   "friction stage starts from the frictionless contact of the undeformed skin, which after a "
+                   "drag of about the face's half-width is other skin, so the dragged skin is let go")
+def test_the_drag_along_the_elevation_holds_after_full_slip(default_simulator):
+    forces, stuck = _slide_along_elevation(default_simulator, 3.0)
+    assert stuck[-2] == 0 and forces[-1] > 0.5 * forces[-2], (forces, stuck)

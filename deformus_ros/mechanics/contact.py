@@ -57,6 +57,10 @@ CANDIDATE_GAP_M = 2e-3
 # A slipping node's friction direction has settled when it turns by less than this (radians) in an
 # iteration: the friction force is then right to 1e-4 of itself, far below the mesh's error of a few per cent.
 SLIP_DIRECTION_TOLERANCE = 1e-4
+# A slipping node's direction moves this share of the way to its trial direction in an iteration, halved
+# (down to the least) each time the move reverses and grown back by half while it does not (_return_mapping).
+INITIAL_SLIP_RELAXATION = 0.5
+MIN_SLIP_RELAXATION = 1 / 64
 # A node that sticks again after slipping more often than this in one friction stage is cycling between the
 # two states: it is carried without friction (see _return_mapping).
 MAX_STICK_SLIP_SWITCHES = 3
@@ -193,6 +197,10 @@ class _ActiveSet:
     slip_direction: np.ndarray | None = None  # (B, 3) unit, in the tangent plane: friction force on a slipping node
     slip_force: np.ndarray | None = None  # (B,) magnitude of that force, tau0 A + alpha lambda of the last iteration
     switches: np.ndarray | None = None  # (B,) how often each node went from slip back to stick in this stage
+    # (B,) how far a slipping node's direction moves towards its trial direction in an iteration, and (B, 3)
+    # its last such move (see _return_mapping)
+    relaxation: np.ndarray | None = None
+    last_turn: np.ndarray | None = None
 
 
 def reachable_region(mechanics: Mechanics, indenter) -> tuple[np.ndarray, np.ndarray] | None:
@@ -260,6 +268,8 @@ def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, rigid_disp
         state.slip_direction = np.zeros((len(x), 3))
         state.slip_force = np.zeros(len(x))
         state.switches = np.zeros(len(x), int)
+        state.relaxation = np.full(len(x), INITIAL_SLIP_RELAXATION)
+        state.last_turn = np.zeros((len(x), 3))
         state.stick = state.active.copy()  # every contact node starts stuck; return mapping lets some slip
         more, converged = _iterate(tile, indenter, state, friction)
         iterations += more
@@ -384,10 +394,20 @@ def _return_mapping(tile: ContactTile, s: _ActiveSet, friction: Friction, deform
     s.slip_force = limit
     if not (switched.any() or turning.any() or lagging.any()):
         return False
-    # A node that was slipping turns half way to its new trial direction: followed in full, the direction
-    # of a long slide can flip between two sides of its anchor for ever.
+    # A node that was slipping turns only part of the way to its new trial direction, and less each time its
+    # turn reverses: followed in full, the directions of a whole contact in slip (a slide) flip between the
+    # two sides of their anchors for ever. In full slip nothing holds the contact sideways but the probe's
+    # end fillets, so a small sideways component of the friction moves it far, which turns the trial
+    # directions back further still (an unstable fixed point: a gain above one, damped by the relaxation).
+    continuing = slips & ~s.stick
+    turn = np.where(continuing[:, None], direction - s.slip_direction, 0.0)
+    reversing = continuing & (np.einsum("ij,ij->i", turn, s.last_turn) < 0)
+    s.relaxation = np.where(reversing, np.maximum(s.relaxation / 2, MIN_SLIP_RELAXATION),
+                            np.where(continuing, np.minimum(s.relaxation * 1.5, INITIAL_SLIP_RELAXATION),
+                                     s.relaxation))
+    s.last_turn = turn
     s.slip_direction[slips] = np.where(s.stick[slips, None], direction[slips],
-                                       _unit(s.slip_direction[slips] + direction[slips]))
+                                       _unit(s.slip_direction[slips] + s.relaxation[slips, None] * turn[slips]))
     s.stick = np.where(frictional, sticks, s.stick)
     return True
 
