@@ -135,18 +135,21 @@ def _slide_along_elevation(simulator, stop_mm):
     return np.array(forces), np.array(stuck)
 
 
-def test_a_slide_along_the_elevation_converges_through_full_slip(default_simulator):
+def test_a_slide_along_the_elevation_converges_through_full_slip_and_keeps_its_drag(default_simulator):
     """Along the 5 mm elevation the whole contact comes to slip within a few steps. Nothing then holds it
     sideways but the probe's end fillets, and the slip directions' fixed point is unstable (they flipped
-    for ever between two sides before their turns were relaxed): every frame must converge."""
-    forces, stuck = _slide_along_elevation(default_simulator, 2.5)
-    assert stuck[-1] == 0, stuck
-    assert np.all(np.diff(forces) > 0) and forces[-1] > 0.25, forces
-
-
-@pytest.mark.xfail(strict=True, reason="open (issue 11): after full slip along the elevation the next frame's "
-                   "friction stage starts from the frictionless contact of the undeformed skin, which after a "
-                   "drag of about the face's half-width is other skin, so the dragged skin is let go")
-def test_the_drag_along_the_elevation_holds_after_full_slip(default_simulator):
+    for ever between two sides before their turns were relaxed): every frame must converge. The frame after
+    full slip continues from the dragged skin, not from the undeformed skin's contact (which let it go)."""
     forces, stuck = _slide_along_elevation(default_simulator, 3.0)
-    assert stuck[-2] == 0 and forces[-1] > 0.5 * forces[-2], (forces, stuck)
+    assert stuck[-2] == 0, stuck
+    assert np.all(np.diff(forces[:-1]) > 0) and forces[-2] > 0.25, forces
+    assert forces[-1] > 0.8 * forces[-2], forces
+
+
+@pytest.mark.xfail(strict=True, reason="open (issue 11): in a long slide along the elevation, in full slip, rows "
+                   "of the flat face cycle between pulling and penetrating; once released and back they are "
+                   "carried without friction (as grazing rim nodes are) and the drag collapses")
+def test_the_drag_along_the_elevation_holds_in_a_long_slide(default_simulator):
+    forces, stuck = _slide_along_elevation(default_simulator, 6.0)
+    first = np.flatnonzero(stuck == 0)[0]
+    assert np.all(forces[first:] > 0.5 * forces[first]), (forces, stuck)

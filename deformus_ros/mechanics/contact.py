@@ -12,8 +12,9 @@ node pulls:
   projects along the beam would push a tilted probe's tissue sideways.) The first active set is the nodes
   the undeformed surface has inside the probe, projected along the beam.
 - Adhesion friction (Adams), a 2-D stick-slip law with memory (`friction.py`): once the normal contact has
-  converged, every contact node starts stuck to its anchor on the probe, held by a force of three unknown
-  components; return mapping lets a node whose tangential holding force exceeds tau0 A + alpha lambda slip
+  converged, every contact node starts stuck to its anchor on the probe (in a frame that continues a
+  sequence, the contact nodes are those the last frame's skin puts in the probe), held by a force of three
+  unknown components; return mapping lets a node whose tangential holding force exceeds tau0 A + alpha lambda slip
   with exactly that force, along the direction that pulls it towards its anchor, until the stick and slip
   sets and the slip directions settle. It runs whenever the scene has friction and the probe touches,
   straight-down indentation included: the skin under the face is held from spreading.
@@ -265,6 +266,8 @@ def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, rigid_disp
         start = time.perf_counter()
         pose = getattr(indenter, "pose", None)
         state.targets = stick_targets(x, tile.points, pose, rigid_displacement, history)
+        if history is not None:
+            _contact_from_history(indenter, state, x, tile.points, history)
         state.slip_direction = np.zeros((len(x), 3))
         state.slip_force = np.zeros(len(x))
         state.switches = np.zeros(len(x), int)
@@ -297,8 +300,29 @@ def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, rigid_disp
         stage_seconds=timings, tile=tile, nodal_forces_n=state.forces, contact_pressure_pa=pressure,
         active=state.active.copy(), stick=state.stick & state.active, contact_normals=state.normal,
         surface_displacement_m=state.displacement, surface_points_m=x, point_displacement_m=field,
-        history=None if pose is None else history_after(pose, tile.points, x + state.displacement,
+        history=None if pose is None else history_after(pose, tile.points, x, state.displacement,
                                                         state.active)), gap
+
+
+def _contact_from_history(indenter, s: _ActiveSet, x: np.ndarray, points: np.ndarray,
+                          history: ContactHistory) -> None:
+    """The friction stage's first contact set when a frame continues a sequence: the skin the last frame
+    left where the probe now is, not the frictionless stage's contact of the undeformed skin. After a drag of
+    about the face's half-width (a slide along the 5 mm elevation) those are different skin, and starting
+    from the undeformed one lets the dragged skin go. Anchored nodes are held at their anchors; other
+    nodes whose predicted position (the last frame's displacement) lies inside the probe touch where they
+    meet its surface, and stick there."""
+    anchored, _ = history.anchors_for(points)
+    predicted = x + history.displacement_for(points)
+    predicted[anchored] = s.targets[anchored]
+    distance, normal = indenter.closest(predicted)
+    touching = anchored | (distance < -PENETRATION_TOLERANCE_M)
+    on_surface = predicted - distance[:, None] * normal
+    s.active = touching
+    s.normal[touching] = normal[touching]
+    s.required[touching] = np.einsum("ij,ij->i", on_surface[touching] - x[touching], normal[touching])
+    newly = touching & ~anchored
+    s.targets[newly] = on_surface[newly]
 
 
 def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | None) -> tuple[int, bool]:

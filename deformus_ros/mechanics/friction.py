@@ -6,9 +6,11 @@ there stays within tau0 A + alpha lambda (A its load area, lambda its normal for
 with exactly that force, along the holding force's direction, and its anchor moves to where it comes to rest.
 
 The anchors of a frame are the deformed positions of its contact nodes, in the probe frame, handed to the
-next frame of the sequence. A node with no anchor (the first frame, a node newly touching) is anchored where
-the probe, moved rigidly from its back-projected first-contact pose, carries the node's undeformed position:
-straight-down indentation holds the skin under the face from spreading, a tilted press carries it along.
+next frame of the sequence with the displacement of the frame's whole tile. In a first frame a node is
+anchored where the probe, moved rigidly from its back-projected first-contact pose, carries the node's
+undeformed position: straight-down indentation holds the skin under the face from spreading, a tilted press
+carries it along. In a later frame a node newly touching is anchored where the skin, displaced as the last
+frame left it, meets the probe (`contact._contact_from_history`).
 The history is forgotten when contact is lost or the probe jumps (any point of its face moves more than
 `Friction.history_reset_m` between frames), since a single frame cannot stand for such a path.
 """
@@ -27,6 +29,20 @@ class ContactHistory:
     pose: Pose  # the pose the anchors were left at
     points: np.ndarray  # (K,) finite-element points in contact, sorted
     anchors_probe_m: np.ndarray  # (K, 3) where each sticks, probe frame
+    # The frame's whole tile: its points, sorted, and their displacement (phantom frame), from which the next
+    # frame predicts where the skin around the contact is (dragged skin is not where it was undeformed).
+    surface_points: np.ndarray | None = None
+    surface_displacement_m: np.ndarray | None = None
+
+    def displacement_for(self, points: np.ndarray) -> np.ndarray:
+        """(B, 3) the last frame's displacement of finite-element points, zero where it had none."""
+        out = np.zeros((len(points), 3))
+        if self.surface_points is None or not len(self.surface_points):
+            return out
+        where = np.minimum(np.searchsorted(self.surface_points, points), len(self.surface_points) - 1)
+        known = self.surface_points[where] == points
+        out[known] = self.surface_displacement_m[where[known]]
+        return out
 
     def anchors_for(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(has_anchor (B,) bool, anchors (B, 3) probe frame, zero where none) for finite-element points."""
@@ -69,10 +85,14 @@ def stick_targets(points_m: np.ndarray, points: np.ndarray, pose: Pose, rigid_di
     return targets
 
 
-def history_after(pose: Pose, points: np.ndarray, deformed_m: np.ndarray, in_contact: np.ndarray
-                  ) -> ContactHistory | None:
-    """The anchors a frame leaves: its contact nodes where they are now, in the probe frame."""
+def history_after(pose: Pose, points: np.ndarray, reference_m: np.ndarray, displacement_m: np.ndarray,
+                  in_contact: np.ndarray) -> ContactHistory | None:
+    """What a frame leaves: its contact nodes where they are now (reference + displacement), in the probe
+    frame, as anchors, and the displacement of all its tile's points."""
+    deformed_m = reference_m + displacement_m
     if not in_contact.any():
         return None
     order = np.argsort(points[in_contact], kind="stable")
-    return ContactHistory(pose, points[in_contact][order], pose.to_probe(deformed_m[in_contact])[order])
+    everywhere = np.argsort(points, kind="stable")
+    return ContactHistory(pose, points[in_contact][order], pose.to_probe(deformed_m[in_contact])[order],
+                          points[everywhere], displacement_m[everywhere])
