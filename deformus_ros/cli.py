@@ -167,7 +167,8 @@ def cmd_demo(args) -> int:
     for i, f in zip(result.indices, result.frames):
         print(f"frame {i}: indentation {f.indentation_m * 1e3:.2f} mm, contact area {f.contact_area_m2 * 1e6:.0f} "
               f"mm^2, max |u| {f.max_displacement_m * 1e3:.2f} mm, strain {f.strain:.2f}"
-              f"{' (beyond mechanics.linear_strain_limit)' if f.beyond_linear_limit else ''}, "
+              f"{' (beyond mechanics.linear_strain_limit)' if f.beyond_linear_limit else ''}"
+              f"{', friction incomplete (drag not trustworthy)' if f.friction_incomplete else ''}, "
               f"stages {', '.join(f.stages)}")
     print(f"{result.summary(len(poses))}; wrote {out / 'demo.mcap'}, {out / 'contact_sheet.png'}, "
           f"{out / 'demo.gif'}, {out / 'frames'}/")
@@ -200,6 +201,10 @@ def _demo_sweep(args) -> int:
     print(f"{len(result.frames)} frames, {len(result.rejected)} rejected; force {series['force_n'].min():.3f}"
           f"..{series['force_n'].max():.3f} N, vessel top depth {np.nanmin(series['vessel_depth_mm']):.2f}.."
           f"{np.nanmax(series['vessel_depth_mm']):.2f} mm")
+    incomplete = [i for i, f in zip(result.indices, result.frames) if f.friction_incomplete]
+    if incomplete:
+        print(f"  friction incomplete (drag not trustworthy) in {len(incomplete)} frames: "
+              f"{', '.join(map(str, incomplete))}")
     for reason in result.rejected:
         print(f"  rejected: {reason}", file=sys.stderr)
     print(f"wrote {out / 'sweep.mcap'}, {out / 'contact_sheet.png'}, {out / 'sweep.gif'}, "

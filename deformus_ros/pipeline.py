@@ -29,6 +29,9 @@ from .scene import PRESETS, Scene, SceneError
 MAX_DISTANCE_FROM_PHANTOM_M = 0.05
 # The strain is measured over the elements under the contact nodes and this far beyond them.
 STRAIN_REGION_MARGIN_M = 5e-3
+# A frame whose friction stage carried more than this share of its contact nodes without friction (nodes
+# cycling in and out of contact or between stick and slip) has a drag that cannot be trusted: flagged.
+MAX_FRICTIONLESS_SHARE = 0.15
 # A beam tilted further than this from straight down (-z) does not look into the tissue.
 MAX_BEAM_TILT_DEG = 80.0
 
@@ -87,6 +90,7 @@ class Frame:
     displacement_at: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
     strain: float = 0.0  # see Deformation.strain
     beyond_linear_limit: bool = False  # see Deformation.beyond_linear_limit
+    friction_incomplete: bool = False  # see Deformation.friction_incomplete
 
     @property
     def total_seconds(self) -> float:
@@ -108,6 +112,9 @@ class Deformation:
     strain: float = 0.0
     # A linear solution strained beyond the scene's mechanics.linear_strain_limit: flagged, not hidden
     beyond_linear_limit: bool = False
+    # More than MAX_FRICTIONLESS_SHARE of the contact nodes carried without friction: the drag (tangential
+    # force, tissue carried along) is not trustworthy; flagged, not hidden
+    friction_incomplete: bool = False
 
 
 class Simulator:
@@ -198,9 +205,10 @@ class Simulator:
                 strain = averaged_principal_strain(mechanics, field, within_xy_m=(
                     touching.min(axis=0) - STRAIN_REGION_MARGIN_M, touching.max(axis=0) + STRAIN_REGION_MARGIN_M))
         linear = "contact_neo_hookean" not in contact.stages
+        friction_incomplete = contact.frictionless_nodes > MAX_FRICTIONLESS_SHARE * int(contact.active.sum())
         return Deformation(pose, projection, effects, contact, displacement, max_displacement, max_per_axis,
                            timer.seconds, strain,
-                           linear and strain > self.scene.mechanics.linear_strain_limit)
+                           linear and strain > self.scene.mechanics.linear_strain_limit, friction_incomplete)
 
     def render(self, deformation: "Deformation") -> Frame:
         """The scatterers in view, moved by the deformation, imaged: the frame of `deformation.pose`."""
@@ -247,7 +255,8 @@ class Simulator:
             scatterers_probe_m=positions_probe, amplitudes=amplitudes, pose=pose,
             reference_pose=projection.reference_pose, effects=effects,
             displacement_at=deformation.displacement_at, strain=deformation.strain,
-            beyond_linear_limit=deformation.beyond_linear_limit)
+            beyond_linear_limit=deformation.beyond_linear_limit,
+            friction_incomplete=deformation.friction_incomplete)
 
     def _contact(self, pose: Pose, projection, effects: Effects, timer: "_StageTimer"):
         from .mechanics import contact as contact_mechanics

@@ -346,7 +346,9 @@ def frame_diagnostics(frame) -> dict[str, str]:
               # scene's mechanics.linear_strain_limit (flagged here, where the user sees it).
               "mechanics_model": "neo_hookean" if "contact_neo_hookean" in frame.stages else "linear",
               "strain": f"{getattr(frame, 'strain', 0.0):.4f}",
-              "beyond_linear_strain_limit": str(bool(getattr(frame, "beyond_linear_limit", False))).lower()}
+              "beyond_linear_strain_limit": str(bool(getattr(frame, "beyond_linear_limit", False))).lower(),
+              # too many contact nodes carried without friction for the frame's drag to be trusted
+              "friction_incomplete": str(bool(getattr(frame, "friction_incomplete", False))).lower()}
     if frame.contact_force_n is None:
         values["contact_force_n"] = "none"
     else:

@@ -124,14 +124,17 @@ def default_simulator(scene_path):
     return Simulator(load_scene(scene_path), "preview")
 
 
-def _slide_along_elevation(simulator, stop_mm):
-    """Untilted at 2 mm, 0.5 mm steps along y on the default mesh: (lateral force, stuck nodes) per frame."""
+def _slide_along_elevation(simulator, stop_mm, flags=None):
+    """Untilted at 2 mm, 0.5 mm steps along y on the default mesh: (lateral force, stuck nodes) per frame;
+    each frame's friction_incomplete flag is appended to `flags`."""
     simulator.forget_contact()
     forces, stuck = [], []
     for y_mm in np.arange(0.0, stop_mm + 1e-9, 0.5):
-        contact_result = simulator.deform(tilted_pose_mm((0, y_mm, -2))).contact  # refused: PoseError
-        forces.append(contact_result.contact_force_n[1])
-        stuck.append(int(contact_result.stick.sum()))
+        deformation = simulator.deform(tilted_pose_mm((0, y_mm, -2)))  # refused: PoseError
+        forces.append(deformation.contact.contact_force_n[1])
+        stuck.append(int(deformation.contact.stick.sum()))
+        if flags is not None:
+            flags.append(deformation.friction_incomplete)
     return np.array(forces), np.array(stuck)
 
 
@@ -153,3 +156,14 @@ def test_the_drag_along_the_elevation_holds_in_a_long_slide(default_simulator):
     forces, stuck = _slide_along_elevation(default_simulator, 6.0)
     first = np.flatnonzero(stuck == 0)[0]
     assert np.all(forces[first:] > 0.5 * forces[first]), (forces, stuck)
+
+
+def test_a_frame_whose_drag_collapses_is_flagged(default_simulator):
+    """Until the collapse above is fixed it must not pass silently: every frame whose drag falls below half
+    of the previous frame's, in a long slide along the elevation, says its friction is incomplete."""
+    flags = []
+    forces, _ = _slide_along_elevation(default_simulator, 8.0, flags)
+    collapsed = np.flatnonzero(forces[1:] < 0.5 * forces[:-1]) + 1
+    assert len(collapsed), forces  # the case this test is about still happens
+    assert all(flags[i] for i in collapsed), (forces, flags)
+    assert not any(flags[:4])  # the first, sticking, frames are sound

@@ -87,6 +87,9 @@ def sweep_rows(quick: bool):
              "target": ""},
             {"measure": "sweep frames refused (with their reason, below)", "median": len(refused),
              "max": len(refused), "count": len(poses), "target": "0"},
+            {"measure": "sweep frames flagged friction incomplete (drag not trustworthy)",
+             "median": sum(f.friction_incomplete for f, _ in frames),
+             "max": sum(f.friction_incomplete for f, _ in frames), "count": len(frames), "target": "0"},
             {"measure": "force change between poses 0.5 mm apart at 3 mm, frictionless, %",
              "median": 100 * float(np.median(jumps)), "max": 100 * float(jumps.max()), "count": len(jumps),
              "target": "< 2"}]

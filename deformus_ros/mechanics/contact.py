@@ -14,9 +14,9 @@ node pulls:
 - Adhesion friction (Adams), a 2-D stick-slip law with memory (`friction.py`): once the normal contact has
   converged, every contact node starts stuck to its anchor on the probe (in a frame that continues a
   sequence, the contact nodes are those the last frame's skin puts in the probe), held by a force of three
-  unknown components; return mapping lets a node whose tangential holding force exceeds tau0 A + alpha lambda slip
-  with exactly that force, along the direction that pulls it towards its anchor, until the stick and slip
-  sets and the slip directions settle. It runs whenever the scene has friction and the probe touches,
+  unknown components; return mapping lets a node whose tangential holding force exceeds
+  tau0 A + alpha lambda slip with exactly that force, along the direction that pulls it towards its anchor,
+  until the stick and slip sets and the slip directions settle. It runs whenever the scene has friction and the probe touches,
   straight-down indentation included: the skin under the face is held from spreading.
 
 Every result carries its status -- converged, the deepest penetration of any top-surface node (inside the
@@ -97,6 +97,9 @@ class ContactResult:
     surface_points_m: np.ndarray  # (B, 3) reference positions of the tile's points
     point_displacement_m: np.ndarray | None  # (P, 3) at every finite-element point; None: nothing moved
     history: ContactHistory | None = None  # where the contact nodes stick, for the next frame
+    # Contact nodes the friction stage carried without friction, because they cycled between states
+    # (see _iterate and _return_mapping): their share says how far the frame's drag can be trusted.
+    frictionless_nodes: int = 0
 
     def torque_about(self, point_m: np.ndarray) -> np.ndarray:
         """Torque (3,) about `point_m` of the forces the probe exerts on the tissue, applied where the
@@ -301,7 +304,8 @@ def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, rigid_disp
         active=state.active.copy(), stick=state.stick & state.active, contact_normals=state.normal,
         surface_displacement_m=state.displacement, surface_points_m=x, point_displacement_m=field,
         history=None if pose is None else history_after(pose, tile.points, x, state.displacement,
-                                                        state.active)), gap
+                                                        state.active),
+        frictionless_nodes=int(np.count_nonzero(state.grazing & state.active))), gap
 
 
 def _contact_from_history(indenter, s: _ActiveSet, x: np.ndarray, points: np.ndarray,
