@@ -264,22 +264,19 @@ class Simulator:
         if last is not None and last[0].same_as(pose) and last[1] == effects.friction:
             timer.seconds["contact_reused"] = 0.0
             return last[2]
-        model = self.scene.mechanics.model
-        contact = None
-        if model != "neo_hookean":
-            contact = contact_mechanics.solve_contact(self._mechanics, self.scene.probe, pose, projection,
-                                                      self.scene.friction if effects.friction else None,
-                                                      self._contact_history)
-            # The solve times its own steps: contact_prepare (a new tile), contact, friction, displacement_field.
-            timer.seconds.update(contact.stage_seconds)
         # `auto` runs the linear model and flags a frame beyond its strain limit (see `deform`): a neo-Hookean
         # frame costs 4-80 s, too slow to stand in for a refused or strained linear one in a live stream.
-        if model == "neo_hookean":
+        if self.scene.mechanics.model == "neo_hookean":
             from .mechanics.large_contact import solve_large_contact
             # Frictionless (its stages list no `friction`), warm-started from the previous such frame.
             contact, self._large_equilibrium = solve_large_contact(self._mechanics, self.scene, pose, projection,
                                                                    self._large_equilibrium)
-            timer.seconds.update(contact.stage_seconds)
+        else:
+            contact = contact_mechanics.solve_contact(self._mechanics, self.scene.probe, pose, projection,
+                                                      self.scene.friction if effects.friction else None,
+                                                      self._contact_history)
+        # The solve times its own steps: contact_prepare (a new tile), contact, friction, displacement_field.
+        timer.seconds.update(contact.stage_seconds)
         if not contact.problems:  # a refused frame leaves the sequence's state as it was
             self._last_contact = (pose, effects.friction, contact)
             self._contact_history = contact.history

@@ -65,6 +65,7 @@ def sweep_rows(quick: bool):
             else:
                 os.environ["DEFORMUS_CACHE"] = previous
     jumps = np.abs(np.diff(forces)) / np.array(forces[:-1])
+    flagged = sum(f.friction_incomplete for f, _ in frames)
     stage_ms = {name: statistics.median(1e3 * f.stage_seconds.get(name, 0.0) for f, _ in frames)
                 for name in ("contact", "friction", "displacement_field", "scatterers_deformed", "imaging")}
     rows = [{"measure": "first contact in a new area (tile condensation, cold), s",
@@ -87,9 +88,8 @@ def sweep_rows(quick: bool):
              "target": ""},
             {"measure": "sweep frames refused (with their reason, below)", "median": len(refused),
              "max": len(refused), "count": len(poses), "target": "0"},
-            {"measure": "sweep frames flagged friction incomplete (drag not trustworthy)",
-             "median": sum(f.friction_incomplete for f, _ in frames),
-             "max": sum(f.friction_incomplete for f, _ in frames), "count": len(frames), "target": "0"},
+            {"measure": "sweep frames flagged friction incomplete (drag not trustworthy)", "median": flagged,
+             "max": flagged, "count": len(frames), "target": "0"},
             {"measure": "force change between poses 0.5 mm apart at 3 mm, frictionless, %",
              "median": 100 * float(np.median(jumps)), "max": 100 * float(jumps.max()), "count": len(jumps),
              "target": "< 2"}]

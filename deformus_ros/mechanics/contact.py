@@ -533,9 +533,8 @@ def _held_and_normal_forces(block, normal, stuck, required, held_displacement, f
         else:
             for a in range(3):
                 forces[i, a] = solution[oi] * normal[i, a] + friction_force[i, a]
-        normal_force[i] = forces[i, 0] * normal[i, 0] + forces[i, 1] * normal[i, 1] + forces[i, 2] * normal[i, 2]
-        if not stuck[i]:
-            normal_force[i] = solution[oi]
+        normal_force[i] = (forces[i, 0] * normal[i, 0] + forces[i, 1] * normal[i, 1] + forces[i, 2] * normal[i, 2]
+                           if stuck[i] else solution[oi])
     return forces, normal_force
 
 

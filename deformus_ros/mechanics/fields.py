@@ -13,6 +13,7 @@ import numba
 import numpy as np
 
 from ..pose import Pose
+from .skin_mesh import signed_volumes
 
 if TYPE_CHECKING:
     from .assembly import Mechanics
@@ -295,7 +296,7 @@ def _centroid_strain_operators(mechanics: Mechanics):
         _, inverse_jacobian = element_gradients(mechanics)
         grad_bary = np.concatenate([-inverse_jacobian.sum(axis=1, keepdims=True), inverse_jacobian], axis=1)
         vertices = mechanics.points_m[mechanics.element_points[:, :4]]
-        volume = np.abs(np.linalg.det(np.transpose(vertices[:, 1:] - vertices[:, :1], (0, 2, 1)))) / 6
+        volume = np.abs(signed_volumes(mechanics.points_m, mechanics.element_points[:, :4]))
         if mechanics.order == 1:
             nodes, gradient = mechanics.element_points[:, :4], grad_bary
         else:

@@ -31,27 +31,28 @@ class ContactHistory:
     anchors_probe_m: np.ndarray  # (K, 3) where each sticks, probe frame
     # The frame's whole tile: its points, sorted, and their displacement (phantom frame), from which the next
     # frame predicts where the skin around the contact is (dragged skin is not where it was undeformed).
-    surface_points: np.ndarray | None = None
-    surface_displacement_m: np.ndarray | None = None
+    surface_points: np.ndarray
+    surface_displacement_m: np.ndarray
 
     def displacement_for(self, points: np.ndarray) -> np.ndarray:
         """(B, 3) the last frame's displacement of finite-element points, zero where it had none."""
-        out = np.zeros((len(points), 3))
-        if self.surface_points is None or not len(self.surface_points):
-            return out
-        where = np.minimum(np.searchsorted(self.surface_points, points), len(self.surface_points) - 1)
-        known = self.surface_points[where] == points
-        out[known] = self.surface_displacement_m[where[known]]
-        return out
+        return _values_at(self.surface_points, self.surface_displacement_m, points)[1]
 
     def anchors_for(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(has_anchor (B,) bool, anchors (B, 3) probe frame, zero where none) for finite-element points."""
-        where = np.searchsorted(self.points, points)
-        where = np.minimum(where, max(len(self.points) - 1, 0))
-        known = (self.points[where] == points) if len(self.points) else np.zeros(len(points), bool)
-        anchors = np.zeros((len(points), 3))
-        anchors[known] = self.anchors_probe_m[where[known]]
-        return known, anchors
+        return _values_at(self.points, self.anchors_probe_m, points)
+
+
+def _values_at(sorted_points: np.ndarray, values: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(known (B,) bool, rows of `values` (B, 3), zero where unknown) for the points, looked up among
+    `sorted_points` (the finite-element points `values` belongs to, sorted)."""
+    out = np.zeros((len(points), 3))
+    if not len(sorted_points):
+        return np.zeros(len(points), bool), out
+    where = np.minimum(np.searchsorted(sorted_points, points), len(sorted_points) - 1)
+    known = sorted_points[where] == points
+    out[known] = values[where[known]]
+    return known, out
 
 
 def face_corners_probe_m(probe: Probe) -> np.ndarray:
