@@ -288,3 +288,45 @@ def test_display_options_from_the_scene(scene_path):
                               ("acquisition.normalize_per_frame=1", "true or false")):
         with pytest.raises(SceneError, match=message):
             load_scene(scene_path, [override])
+
+
+def test_fresnel_integrals_match_scipy():
+    """The fast preset's own Fresnel integrals (table below |x| = 3, asymptotic beyond) against scipy's."""
+    import numba
+    import scipy.special
+
+    from deformus_ros.imaging.fast_kernels import fresnel_integrals
+
+    @numba.njit
+    def evaluate(x, out):
+        for i in range(x.shape[0]):
+            out[i] = fresnel_integrals(x[i])
+
+    x = np.concatenate([np.linspace(-40, 40, 80001), np.linspace(2.99, 3.01, 2001), [0.0, 1e-9, -1e-9]])
+    ours = np.empty(len(x), complex)
+    evaluate(x, ours)
+    s, c = scipy.special.fresnel(x)
+    assert np.max(np.abs(ours - (c + 1j * s))) < 1e-7
+
+
+def test_elevation_group_path_is_the_phase_slope(probe, small_acq):
+    """The closed-form d(phase)/dk of the elevation factor against a centred difference (+-0.01 % of k),
+    wherever the factor is within 20 dB of its in-plane value."""
+    from deformus_ros.imaging.transducer import transducer
+    from deformus_ros.imaging.transducer_kernels import elevation_factor, elevation_factor_and_slope
+
+    xd = transducer(probe, small_acq)
+    k = 2 * np.pi * xd.fc / xd.c
+    dk = 1e-4 * k
+    checked = 0
+    for y in np.linspace(-4 * MM, 4 * MM, 17):
+        for r in np.linspace(1 * MM, 40 * MM, 40):
+            e, slope = elevation_factor_and_slope(k, y, r, xd.inv_focus, xd.height, True)
+            if abs(e) < 0.1 * abs(elevation_factor(k, 0.0, r, xd.inv_focus, xd.height)):
+                continue
+            hi = elevation_factor(k + dk, y, r, xd.inv_focus, xd.height)
+            lo = elevation_factor(k - dk, y, r, xd.inv_focus, xd.height)
+            difference = np.angle(hi * np.conj(lo)) / (2 * dk)
+            assert (slope * np.conj(e)).imag / abs(e) ** 2 == pytest.approx(difference, abs=5e-6)
+            checked += 1
+    assert checked > 300

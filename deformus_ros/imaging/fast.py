@@ -13,10 +13,9 @@ import math
 
 import numpy as np
 import scipy.fft
-import scipy.special
 
 from . import fast_kernels as kern
-from .grid import Grid, plane_wave_arrival
+from .grid import Grid
 from .transducer import Transducer, band_table, pulse_support, worker_threads
 from .transducer_kernels import elevation_factors
 
@@ -39,21 +38,21 @@ def narrow_band_table(xd: Transducer, pos, angles):
     return band_table(xd, float(np.max(np.abs(pos[:, 1]))), float(np.max(farthest) / np.min(np.cos(angles))))
 
 
+def _run_edges(xd: Transducer, runs):
+    """The aperture edges of each coupled run: pitch / 2 beyond its end elements."""
+    lo = np.array([xd.element_x[first] - xd.pitch / 2 for first, _ in runs], float)
+    hi = np.array([xd.element_x[last] + xd.pitch / 2 for _, last in runs], float)
+    return lo, hi
+
+
 def transmit_aperture(xd: Transducer, x, depth, angles, runs) -> np.ndarray:
     """The stationary-phase aperture factor (N, A) of each plane wave at lateral x and path depth (N,):
     the Fresnel integrals across the edges of each coupled run (pitch / 2 beyond its end elements), summed
     over the runs; 1 + i well inside the insonified zone of the whole array."""
-    k = 2 * np.pi * xd.fc / xd.c
-    s, co = np.sin(angles)[None, :], np.cos(angles)[None, :]
-    depth = depth[:, None]
-    foot = x[:, None] - depth * s / co
-    scale = np.sqrt(k * co ** 3 / depth / np.pi)
-    aperture = np.zeros(foot.shape, np.complex128)
-    for first, last in runs:
-        s_up, c_up = scipy.special.fresnel((xd.element_x[last] + xd.pitch / 2 - foot) * scale)
-        s_lo, c_lo = scipy.special.fresnel((xd.element_x[first] - xd.pitch / 2 - foot) * scale)
-        aperture += (c_up - c_lo) + 1j * (s_up - s_lo)
-    return aperture
+    out = np.empty((len(x), len(angles)), np.complex128)
+    kern.aperture_factors(np.ascontiguousarray(x, float), np.ascontiguousarray(depth, float),
+                          np.sin(angles), np.cos(angles), 2 * np.pi * xd.fc / xd.c, *_run_edges(xd, runs), out)
+    return out
 
 
 def plane_wave_transmit(xd: Transducer, pos, angles, elevation: bool, runs):
@@ -61,38 +60,29 @@ def plane_wave_transmit(xd: Transducer, pos, angles, elevation: bool, runs):
     over the coupled parts of the aperture (`runs`, see `coupled_runs`): sum_e P_ie exp(i k c delay_e) ~
     (1/pitch) P(x*) sqrt(pi / phi'') sum_runs F(u_a, u_b) exp(i phi*), x* the element the front comes from,
     F the Fresnel integral across a run's edges (1 + i inside its insonified zone, a taper and the edge
-    wave outside it). Returns the field (N, A), the first arrival over the runs (N, A) and the transmit
-    path length (N, A)."""
+    wave outside it). Returns the field (N, A) and the first arrival over the runs (N, A)."""
     k = 2 * np.pi * xd.fc / xd.c
-    pitch = xd.pitch
-    x = pos[:, 0:1]
-    depth = np.maximum(np.hypot(pos[:, 2], pos[:, 1]), xd.small_distance)[:, None]  # 3-D path in the x-z plane
-    s, co = np.sin(angles)[None, :], np.cos(angles)[None, :]
-    offset = np.minimum(xd.element_x[0] * s, xd.element_x[-1] * s)
-    path = depth / co
-    curvature = k * co ** 3 / depth  # phi'' of the phase along the aperture at the foot
-    aperture = transmit_aperture(xd, pos[:, 0], depth[:, 0], angles, runs)
-    u = np.abs(k * xd.seg_length / 2 * s) + 1e-16
-    element = co * np.sin(u) / u / path ** (1.0 if elevation else 0.5)  # obliquity x directivity / spreading
-    sub_array = np.mean(np.cos(k * xd.sub_offset[:, None, None] * s[None]), axis=0)
-    phase = k * (x * s + depth * co - offset)
-    field = (element * sub_array / pitch * np.sqrt(np.pi / curvature) * aperture * np.exp(1j * phase)
-             * np.exp(-xd.atten_np_m_hz * xd.fc * path))
-    arrival = np.full(field.shape, np.inf)
-    for first, last in runs or [(0, len(xd.element_x) - 1)]:
-        edges = (xd.element_x[first], xd.element_x[last])
-        arrival = np.minimum(arrival, np.stack([plane_wave_arrival(xd, a, pos[:, 0], depth[:, 0], edges)
-                                                for a in angles], axis=1))
+    depth = np.maximum(np.hypot(pos[:, 2], pos[:, 1]), xd.small_distance)  # 3-D path in the x-z plane
+    sines, cosines = np.sin(angles), np.cos(angles)
+    offsets = np.minimum(xd.element_x[0] * sines, xd.element_x[-1] * sines)
+    sub_arrays = np.mean(np.cos(k * xd.sub_offset[:, None] * sines[None, :]), axis=0)
+    runs = runs or [(0, len(xd.element_x) - 1)]
+    field = np.empty((len(pos), len(angles)), np.complex128)
+    arrival = np.empty(field.shape)
+    kern.plane_wave_fields(pos[:, 0].copy(), depth, sines, cosines, offsets, sub_arrays, k, xd.pitch,
+                           xd.seg_length, 1.0 if elevation else 0.5, xd.atten_np_m_hz * xd.fc, xd.c,
+                           *_run_edges(xd, runs), np.array([xd.element_x[first] for first, _ in runs], float),
+                           np.array([xd.element_x[last] for _, last in runs], float), field, arrival)
     if elevation:
         # the path depends on |angle| only: a symmetric steering range needs half the evaluations
-        cosines, which = np.unique(co[0], return_inverse=True)
-        factor = np.empty((len(pos), len(cosines)), np.complex128)
+        unique_cosines, which = np.unique(cosines, return_inverse=True)
+        factor = np.empty((len(pos), len(unique_cosines)), np.complex128)
         group_path = np.empty(factor.shape)
-        elevation_factors(k, pos[:, 1].copy(), depth / cosines[None, :], xd.inv_focus, xd.height,
-                          *narrow_band_table(xd, pos, angles), factor, group_path)
+        elevation_factors(k, pos[:, 1].copy(), depth[:, None] / unique_cosines[None, :], xd.inv_focus,
+                          xd.height, *narrow_band_table(xd, pos, angles), factor, group_path)
         field *= factor[:, which]
         arrival += group_path[:, which] / xd.c
-    return field, arrival, path
+    return field, arrival
 
 
 @functools.lru_cache(maxsize=8)
@@ -117,19 +107,17 @@ def fast_iq(xd: Transducer, pos, rc, angles, grid: Grid, elevation: bool, f_numb
     runs = coupled_runs(coupled)
     if n == 0 or not runs:
         return np.zeros((n_el, n_ang, grid.n_samples), np.complex64)
+    # sorted by x, each element's scatterers lie in one contiguous, cache-friendly range
+    order = np.argsort(pos[:, 0], kind="stable")
+    pos, rc = pos[order], rc[order]
     # receive elements any pixel near the scatterer can use (f-number aperture, plus a margin)
     reach = (pos[:, 2] / (2 * f_number) if f_number > 0 else np.full(n, np.inf)) + FAST_APERTURE_MARGIN_M
     e_lo = np.searchsorted(xd.element_x, pos[:, 0] - reach, side="left").astype(np.int64)
     e_hi = np.searchsorted(xd.element_x, pos[:, 0] + reach, side="right").astype(np.int64)
-    kc = 2 * np.pi * xd.fc / xd.c
-    resp_rx = np.zeros((n, n_el), np.complex128)
-    rm_rx = np.zeros((n, n_el))
-    kern.receive_responses(pos, xd.element_x, xd.sub_offset, kc, xd.seg_length, xd.small_distance,
-                           1.0 if elevation else 0.5, xd.atten_np_m_hz * xd.fc, elevation, xd.inv_focus,
-                           xd.height, *narrow_band_table(xd, pos, angles), e_lo, e_hi, resp_rx, rm_rx)
-    if len(runs) > 1 or runs[0] != (0, n_el - 1):
-        resp_rx *= coupled[None, :]  # an uncoupled element receives nothing
-    tx_weight, tx_delay, _ = plane_wave_transmit(xd, pos, angles, elevation, runs)
+    widest = float(np.max(reach))
+    first = np.searchsorted(pos[:, 0], xd.element_x - widest, side="left").astype(np.int64)
+    last = np.searchsorted(pos[:, 0], xd.element_x + widest, side="right").astype(np.int64)
+    tx_weight, tx_delay = plane_wave_transmit(xd, pos, angles, elevation, runs)
     tx_weight *= np.where(pos[:, 2] >= 0, rc, 0.0)[:, None] * (1.0 if elevation else xd.element_width)
 
     # impulses on a padded window (echoes just outside it still ring into it), then one FFT convolution per
@@ -138,7 +126,12 @@ def fast_iq(xd: Transducer, pos, rc, angles, grid: Grid, elevation: bool, f_numb
     n_fft = scipy.fft.next_fast_len(grid.n_samples + 2 * pad)
     t0 = grid.t_first - pad / xd.fs
     buf = np.zeros((n_el, n_ang, n_fft), np.complex64)
-    kern.deposit_echoes(buf, t0, xd.fs, xd.c, tx_delay, tx_weight, resp_rx, rm_rx, e_lo, e_hi)
+    kern.receive_and_deposit(buf, (tx_delay - t0) * xd.fs, tx_weight.astype(np.complex64), xd.fs / xd.c, pos,
+                             e_lo, e_hi, first, last,
+                             xd.element_x, np.asarray(coupled, float), xd.sub_offset, 2 * np.pi * xd.fc / xd.c,
+                             xd.seg_length, xd.small_distance, 1.0 if elevation else 0.5,
+                             xd.atten_np_m_hz * xd.fc, elevation, xd.inv_focus, xd.height,
+                             *narrow_band_table(xd, pos, angles))
     spectrum = scipy.fft.fft(buf, axis=-1, workers=worker_threads())
     t = grid.t_first + np.arange(grid.n_samples) / xd.fs
     # path length ~ c t less half the largest steering delay (the front leaves the array over that time)

@@ -1,4 +1,4 @@
-"""Numba kernels of the narrow-band fast model: receive element responses at fc and the deposit of echo
+"""Numba kernel of the narrow-band fast model: receive element responses at fc and the deposit of echo
 impulses (see `fast.py`). Deterministic like all imaging kernels: one thread per output value, fixed
 summation order."""
 from __future__ import annotations
@@ -8,60 +8,171 @@ import math
 
 import numba
 import numpy as np
+import scipy.special
 
-from .transducer_kernels import band_elevation_factor, elevation_group_path, sub_element_geometry
+from .transducer_kernels import band_elevation_factor, sub_element_geometry
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def receive_responses(pos, x_el, sub_offset, k_center, seg_length, small_distance, spreading_power, atten_np_m,
-                      elevation, inv_focus, height, table, dy, r0, dr, e_lo, e_hi, resp, rm):
-    """Narrow-band (fc; the elevation factor's magnitude over the band) element responses of the fast preset, for elements e_lo[i] <= e < e_hi[i] only (the
-    receive aperture that can reach the image): resp (N, E) complex; rm (N, E) the echo's receive path: mean
-    sub-element distance plus the elevation factor's group delay."""
-    n_el = x_el.shape[0]
+def receive_and_deposit(buf, tx_samples, tx_weight, samples_per_m, pos, e_lo, e_hi, first, last, x_el, coupled,
+                        sub_offset, k_center, seg_length, small_distance, spreading_power, atten_np_m, elevation,
+                        inv_focus, height, table, dy, r0, dr):
+    """Echo impulses of every scatterer i on every receive element e_lo[i] <= e < e_hi[i] (the aperture that
+    can reach the image), deposited into buf (E, A, T) with 4-point Lagrange weights, so that a later
+    convolution with the pulse interpolates them at the fractional delay.
+
+    The receive response is SIMUS's at fc: the sub-elements' mean of obliquity x directivity x
+    exp((-atten + i k) r) / r^p, times the elevation factor (band magnitude, phase at fc), whose group
+    delay places the echo; an uncoupled element (coupled[e] == 0) receives nothing. The impulse is
+    conj(tx_weight[i, a] response) at tx_samples[i, a] + receive path x samples_per_m (in samples of buf).
+    The deposit runs in single precision, as buf holds it.
+
+    Scatterers are sorted by x; element e visits only first[e] <= i < last[e], those within the widest
+    aperture of it. Parallel over elements: each thread owns buf[e] and adds scatterers in index order."""
+    n_el, n_ang, n_t = buf.shape
     n_sub = sub_offset.shape[0]
-    for i in numba.prange(pos.shape[0]):
+    one, two, sixth, half = np.float32(1.0), np.float32(2.0), np.float32(1.0 / 6.0), np.float32(0.5)
+    for e in numba.prange(n_el):
+        if coupled[e] == 0.0:
+            continue
         r = np.empty((n_el, n_sub))
         amp = np.empty((n_el, n_sub))
-        sub_element_geometry(pos[i, 0], pos[i, 1], pos[i, 2], x_el, sub_offset, k_center, seg_length,
-                             small_distance, spreading_power, e_lo[i], e_hi[i], r, amp)
-        for e in range(e_lo[i], e_hi[i]):
-            s = 0j
-            rsum = 0.0
+        for i in range(first[e], last[e]):
+            if not (e_lo[i] <= e < e_hi[i]):
+                continue
+            sub_element_geometry(pos[i, 0], pos[i, 1], pos[i, 2], x_el, sub_offset, k_center, seg_length,
+                                 small_distance, spreading_power, e, e + 1, r, amp)
+            response = 0j
+            path = 0.0
             for m in range(n_sub):
-                d = r[e, m]
-                s += amp[e, m] * cmath.exp((-atten_np_m + 1j * k_center) * d)
-                rsum += d
-            rmean = rsum / n_sub
-            s /= n_sub
-            rm[i, e] = rmean
+                response += amp[e, m] * cmath.exp((-atten_np_m + 1j * k_center) * r[e, m])
+                path += r[e, m]
+            path /= n_sub
+            response *= coupled[e] / n_sub
             if elevation:
-                s *= band_elevation_factor(k_center, pos[i, 1], rmean, inv_focus, height, table, dy, r0, dr)
-                rm[i, e] += elevation_group_path(k_center, pos[i, 1], rmean, inv_focus, height)
-            resp[i, e] = s
+                factor, group_path = band_elevation_factor(k_center, pos[i, 1], path, inv_focus, height, table,
+                                                           dy, r0, dr)
+                response *= factor
+                path += group_path
+            rx_samples = path * samples_per_m
+            resp_re, resp_im = np.float32(response.real), np.float32(response.imag)
+            for a in range(n_ang):
+                where = tx_samples[i, a] + rx_samples
+                n0 = int(where)  # floor for where >= 0; anything below 1 is skipped either way
+                if n0 < 1 or n0 > n_t - 3:
+                    continue
+                u = np.float32(where - n0)
+                tx = tx_weight[i, a]
+                w_re = resp_re * tx.real - resp_im * tx.imag  # conj(response x tx)
+                w_im = -(resp_re * tx.imag + resp_im * tx.real)
+                before, after, after2 = u + one, u - one, u - two
+                lagrange0 = -u * after * after2 * sixth
+                lagrange1 = before * after * after2 * half
+                lagrange2 = -before * u * after2 * half
+                lagrange3 = before * u * after * sixth
+                row = buf[e, a]
+                row[n0 - 1] += complex(w_re * lagrange0, w_im * lagrange0)
+                row[n0] += complex(w_re * lagrange1, w_im * lagrange1)
+                row[n0 + 1] += complex(w_re * lagrange2, w_im * lagrange2)
+                row[n0 + 2] += complex(w_re * lagrange3, w_im * lagrange3)
+
+
+FRESNEL_TABLE_LIMIT = 3.0  # |x| below it: the table; above it: the asymptotic expansion (error < 1e-7)
+FRESNEL_TABLE_STEP = 1.0 / 128
+_FRESNEL_NODES = np.arange(0.0, FRESNEL_TABLE_LIMIT + 2 * FRESNEL_TABLE_STEP, FRESNEL_TABLE_STEP)
+FRESNEL_TABLE = np.array([complex(c, s) for s, c in zip(*scipy.special.fresnel(_FRESNEL_NODES))])
+FRESNEL_SLOPE = np.exp(0.5j * np.pi * _FRESNEL_NODES ** 2)  # d/dx (C + i S), exact
+
+
+@numba.njit(cache=True, nogil=True)
+def fresnel_integrals(x):
+    """C(x) + i S(x), the Fresnel integrals int_0^x exp(i pi t^2 / 2) dt, to about 1e-7 absolute.
+
+    |x| < 3: cubic Hermite interpolation of scipy's values on a 1/128 grid, with the exact derivative
+    (error < 4e-9); beyond: the asymptotic expansion C = 1/2 + f sin(pi x^2 / 2) - g cos(pi x^2 / 2),
+    S = 1/2 - f cos(pi x^2 / 2) - g sin(pi x^2 / 2), f and g summed until their terms stop falling or
+    drop below 1e-12 (Abramowitz & Stegun 7.3.9, 7.3.10, 7.3.27, 7.3.28). Odd in x."""
+    ax = abs(x)
+    if ax < FRESNEL_TABLE_LIMIT:
+        where = ax / FRESNEL_TABLE_STEP
+        node = int(where)
+        t = where - node
+        h = FRESNEL_TABLE_STEP
+        t2, t3 = t * t, t * t * t
+        value = ((2 * t3 - 3 * t2 + 1) * FRESNEL_TABLE[node] + (t3 - 2 * t2 + t) * h * FRESNEL_SLOPE[node]
+                 + (-2 * t3 + 3 * t2) * FRESNEL_TABLE[node + 1] + (t3 - t2) * h * FRESNEL_SLOPE[node + 1])
+    else:
+        inv_w2 = 1.0 / (math.pi * ax * ax) ** 2
+        f_sum, g_sum = 0.0, 0.0
+        f_term, g_term = 1.0, 1.0
+        n = 0
+        while True:
+            f_sum += f_term
+            g_sum += g_term
+            n += 1
+            # the next odd factors of 1 3 5 ... (4n - 1) and of 1 3 5 ... (4n + 1)
+            f_next = -f_term * (4 * n - 3) * (4 * n - 1) * inv_w2
+            g_next = -g_term * (4 * n - 1) * (4 * n + 1) * inv_w2
+            if abs(f_next) >= abs(f_term) or abs(f_next) < 1e-12:
+                break
+            f_term, g_term = f_next, g_next
+        f = f_sum / (math.pi * ax)
+        g = g_sum / (math.pi * math.pi * ax * ax * ax)
+        z = 0.5 * math.pi * ax * ax
+        sin_z, cos_z = math.sin(z), math.cos(z)
+        value = complex(0.5 + f * sin_z - g * cos_z, 0.5 - f * cos_z - g * sin_z)
+    return value if x >= 0 else -value
+
+
+@numba.njit(cache=True, nogil=True)
+def aperture_factor(x, depth, sine, cosine, k, run_lo, run_hi):
+    """The stationary-phase aperture factor of a plane wave steered to (sine, cosine) at lateral x and path
+    depth: the Fresnel integrals across the edges run_lo[r], run_hi[r] of each coupled run, summed; 1 + i
+    well inside the insonified zone."""
+    foot = x - depth * sine / cosine
+    scale = math.sqrt(k * cosine ** 3 / depth / math.pi)
+    total = 0j
+    for r in range(run_lo.shape[0]):
+        total += fresnel_integrals((run_hi[r] - foot) * scale) - fresnel_integrals((run_lo[r] - foot) * scale)
+    return total
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def deposit_echoes(buf, t0, fs, c, tx_delay, tx_weight, rx_weight, rm, e_lo, e_hi):
-    """Echo impulses conj(tx_weight[i, a] rx_weight[i, e]) at tau = tx_delay[i, a] + rm[i, e] / c, deposited
-    into buf (E, A, T) (samples at t0 + n / fs) with 4-point Lagrange weights, so that a later convolution
-    with the pulse interpolates it at the fractional delay. Parallel over elements: each thread owns
-    buf[e] and adds scatterers in index order."""
-    n_el, n_ang, n_t = buf.shape
-    for e in numba.prange(n_el):
-        for i in range(tx_delay.shape[0]):
-            if not (e_lo[i] <= e < e_hi[i]):
-                continue
-            rx_t = rm[i, e] / c
-            for a in range(n_ang):
-                pos = (tx_delay[i, a] + rx_t - t0) * fs
-                n0 = int(math.floor(pos))
-                if n0 < 1 or n0 > n_t - 3:
-                    continue
-                u = pos - n0
-                w = rx_weight[i, e] * tx_weight[i, a]
-                w = w.real - 1j * w.imag
-                buf[e, a, n0 - 1] += w * (-u * (u - 1) * (u - 2) / 6)
-                buf[e, a, n0] += w * ((u + 1) * (u - 1) * (u - 2) / 2)
-                buf[e, a, n0 + 1] += w * (-(u + 1) * u * (u - 2) / 2)
-                buf[e, a, n0 + 2] += w * ((u + 1) * u * (u - 1) / 6)
+def aperture_factors(x, depth, sines, cosines, k, run_lo, run_hi, out):
+    """aperture_factor for every point (N,) and transmit (A,) -> out (N, A)."""
+    for i in numba.prange(x.shape[0]):
+        for a in range(sines.shape[0]):
+            out[i, a] = aperture_factor(x[i], depth[i], sines[a], cosines[a], k, run_lo, run_hi)
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def plane_wave_fields(x, depth, sines, cosines, offsets, sub_arrays, k, pitch, seg_length, spreading_power,
+                      atten_np_m, c, run_lo, run_hi, arrival_lo, arrival_hi, field, arrival):
+    """The narrow-band transmit field of each steered plane wave at each point (see
+    `fast.plane_wave_transmit`) -> field (N, A), and its first arrival -> arrival (N, A): the envelope of
+    the wavelets of each coupled run arrival_lo[r]..arrival_hi[r] (element centres; the plane front inside
+    the insonified zone, the edge's circular wave outside), the earliest over the runs. offsets (A,): the
+    steering delay's origin times c; sub_arrays (A,): the sub-element factor of each transmit."""
+    for i in numba.prange(x.shape[0]):
+        d = depth[i]
+        for a in range(sines.shape[0]):
+            s, co = sines[a], cosines[a]
+            path = d / co
+            curvature = k * co ** 3 / d  # phi'' of the phase along the aperture at the foot
+            u = abs(k * seg_length / 2 * s) + 1e-16
+            spreading = path if spreading_power == 1.0 else math.sqrt(path)
+            element = co * math.sin(u) / u / spreading  # obliquity x directivity / spreading
+            phase = k * (x[i] * s + d * co - offsets[a])
+            field[i, a] = (element * sub_arrays[a] / pitch * math.sqrt(math.pi / curvature)
+                           * aperture_factor(x[i], d, s, co, k, run_lo, run_hi)
+                           * cmath.exp(complex(-atten_np_m * path, phase)))
+            foot = x[i] - d * s / co
+            first = math.inf
+            for r in range(arrival_lo.shape[0]):
+                if arrival_lo[r] <= foot <= arrival_hi[r]:
+                    distance = x[i] * s + d * co - offsets[a]
+                else:
+                    edge = min(max(foot, arrival_lo[r]), arrival_hi[r])
+                    distance = edge * s - offsets[a] + math.hypot(x[i] - edge, d)
+                first = min(first, distance)
+            arrival[i, a] = first / c
