@@ -11,8 +11,10 @@ field; `probe_signed_distance` is the exact distance to the same body.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from .pose import Pose
@@ -50,20 +52,45 @@ def probe_surface_projection(probe: Probe, pose: Pose, points_m: np.ndarray) -> 
     """Signed distance (m, negative inside) from phantom-frame points (N x 3) to the probe body, and the
     body's outward unit normal at each point's closest surface point (N x 3, phantom frame): the closest
     surface point is `points - distance * normal`."""
-    q = pose.to_probe(np.asarray(points_m, dtype=float).reshape(-1, 3))
+    points = np.ascontiguousarray(np.asarray(points_m, dtype=float).reshape(-1, 3))
     half = np.array([probe.face_length_m / 2, probe.face_width_m / 2, probe.body_height_m / 2])
-    r = probe.fillet_radius_m
-    centred = q - np.array([0.0, 0.0, -half[2]])
-    d = np.abs(centred) - (half - r)
-    beyond = np.maximum(d, 0.0)
-    outside = np.linalg.norm(beyond, axis=1)
-    distance = outside + np.minimum(d.max(axis=1), 0.0) - r
-    # Outside the core box (the body shrunk by the fillet) the normal points from the core's nearest point;
-    # inside it, along the axis whose face is nearest.
-    nearest_axis = np.eye(3)[np.argmax(d, axis=1)]
-    direction = np.where(outside[:, None] > 0, beyond / np.maximum(outside, 1e-300)[:, None], nearest_axis)
-    normal = np.where(centred < 0, -1.0, 1.0) * direction
-    return distance, normal @ pose.rotation.T
+    distance, normal = np.empty(len(points)), np.empty((len(points), 3))
+    _rounded_box_projection(points, pose.position_m, np.ascontiguousarray(pose.rotation), half,
+                            probe.fillet_radius_m, distance, normal)
+    return distance, normal
+
+
+@numba.njit(cache=True)
+def _rounded_box_projection(points, position, rotation, half, radius, distance, normal):
+    """probe_surface_projection's kernel (it runs every contact iteration). The body is the core box (half
+    extents half - radius, centred half[2] above the face) grown by the radius: outside the core the normal
+    points from the core's nearest point; inside it, along the axis whose face is nearest."""
+    centred = np.empty(3)
+    d = np.empty(3)
+    direction = np.empty(3)
+    for i in range(points.shape[0]):
+        for a in range(3):
+            q = 0.0
+            for k in range(3):
+                q += (points[i, k] - position[k]) * rotation[k, a]
+            centred[a] = q + half[2] if a == 2 else q
+            d[a] = abs(centred[a]) - (half[a] - radius)
+        outside = math.sqrt(max(d[0], 0.0) ** 2 + max(d[1], 0.0) ** 2 + max(d[2], 0.0) ** 2)
+        nearest = 0
+        for a in range(1, 3):
+            if d[a] > d[nearest]:
+                nearest = a
+        distance[i] = outside + min(d[nearest], 0.0) - radius
+        for a in range(3):
+            if outside > 0:
+                direction[a] = max(d[a], 0.0) / outside
+            else:
+                direction[a] = 1.0 if a == nearest else 0.0
+            if centred[a] < 0:
+                direction[a] = -direction[a]
+        for k in range(3):
+            normal[i, k] = (direction[0] * rotation[k, 0] + direction[1] * rotation[k, 1]
+                            + direction[2] * rotation[k, 2])
 
 
 def lower_surface(probe: Probe, x_m: np.ndarray, y_m: np.ndarray):

@@ -26,6 +26,7 @@ the tile and the starting active set are functions of the pose alone.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -341,6 +342,7 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
     x = tile.points_m
     n_points = len(x)
     active, rows = None, None
+    no_slip = np.zeros((0, 3))  # the frictionless stage has no slip directions to keep tangential
     limit = MAX_ACTIVE_SET_ITERATIONS if friction is None else MAX_FRICTION_ITERATIONS
     for iteration in range(1, limit + 1):
         if active is None or not np.array_equal(active, np.flatnonzero(s.active)):
@@ -349,10 +351,10 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
             # The compliance rows of the contact nodes, gathered once per active set (stick-slip iterations
             # keep it); C is symmetric, and gathering its rows is contiguous, its columns are not.
             rows = tile.compliance[dofs]
+            block = np.ascontiguousarray(rows[:, dofs]).reshape(len(active), 3, len(active), 3)
         s.normal_force[:] = 0.0
         s.forces[:] = 0.0
         if len(active):
-            block = rows[:, dofs].reshape(len(active), 3, len(active), 3)
             _solve_linear(block, x, s, active, friction)
         s.displacement = (s.forces[active].ravel() @ rows).reshape(n_points, 3)
 
@@ -370,26 +372,59 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
             changed = True
         deformed = x + s.displacement
         distance, normal = indenter.closest(deformed)
-        penetrating = ~s.active & ~pulling & (distance < -PENETRATION_TOLERANCE_M)
         # Contact on the true surface: each contact node is held on the tangent plane at the probe's point
         # closest to where the node is now, re-projected every iteration until the nodes lie on the probe.
-        off_surface = s.active & (np.abs(distance) > PENETRATION_TOLERANCE_M)
-        holding = s.active | penetrating
-        if off_surface.any() or penetrating.any():
-            surface_point = deformed[holding] - distance[holding, None] * normal[holding]
-            s.normal[holding] = normal[holding]
-            s.required[holding] = np.einsum("ij,ij->i", surface_point - x[holding], normal[holding])
-            s.active |= penetrating
-            if friction is not None:
-                s.grazing |= penetrating & s.released
-                s.stick |= penetrating & ~s.grazing
-                s.slip_direction[holding] = _unit(_tangential(s.slip_direction[holding], s.normal[holding]))
+        if _hold_on_surface(x, deformed, distance, normal, pulling, s.active, s.released, s.grazing, s.stick,
+                            s.normal, s.required, no_slip if friction is None else s.slip_direction,
+                            friction is not None):
             changed = True
         if friction is not None and _return_mapping(tile, s, friction, deformed, pulling):
             changed = True
         if not changed:
             return iteration, True
     return limit, False
+
+
+@numba.njit(cache=True)
+def _hold_on_surface(x, deformed, distance, normal, pulling, active, released, grazing, stick, held_normal,
+                     required, slip_direction, with_friction):
+    """Hold every contact node, and every other node that penetrates the probe (unless it is being pulled
+    off), on the tangent plane at its closest probe point, when any of them is off the surface; a node that
+    penetrates again after it was released in this stage is carried without friction (see `_iterate`).
+    Updates the state in place; True when it changed."""
+    n = active.shape[0]
+    penetrating = np.zeros(n, np.bool_)
+    moved = False
+    for i in range(n):
+        penetrating[i] = not active[i] and not pulling[i] and distance[i] < -PENETRATION_TOLERANCE_M
+        if penetrating[i] or (active[i] and abs(distance[i]) > PENETRATION_TOLERANCE_M):
+            moved = True
+    if not moved:
+        return False
+    for i in range(n):
+        if not (active[i] or penetrating[i]):
+            continue
+        along = 0.0
+        for a in range(3):
+            held_normal[i, a] = normal[i, a]
+            along += (deformed[i, a] - distance[i] * normal[i, a] - x[i, a]) * normal[i, a]
+        required[i] = along
+        if penetrating[i]:
+            active[i] = True
+            if with_friction:
+                grazing[i] = grazing[i] or released[i]
+                stick[i] = stick[i] or not grazing[i]
+        if with_friction:
+            tangential = np.empty(3)
+            across = 0.0
+            for a in range(3):
+                across += slip_direction[i, a] * held_normal[i, a]
+            for a in range(3):
+                tangential[a] = slip_direction[i, a] - across * held_normal[i, a]
+            length = math.sqrt(tangential[0] ** 2 + tangential[1] ** 2 + tangential[2] ** 2)
+            for a in range(3):
+                slip_direction[i, a] = tangential[a] / length if length > 0 else 0.0
+    return True
 
 
 def _return_mapping(tile: ContactTile, s: _ActiveSet, friction: Friction, deformed: np.ndarray,
@@ -406,47 +441,92 @@ def _return_mapping(tile: ContactTile, s: _ActiveSet, friction: Friction, deform
     The slip force is that of the last iteration's lambda, so that each
     linear solve stays symmetric (a frictional column alpha lambda would let a neighbour's pressure pull a rim
     node off and back on forever); the iterations go on until it has settled as well."""
-    limit = friction.tau0_pa * tile.load_area_m2 + friction.alpha * np.maximum(s.normal_force, 0.0)
-    frictional = s.active & ~s.grazing & ~pulling
-    towards_anchor = np.where(s.stick[:, None], 0.0, _tangential(s.targets - deformed, s.normal))
-    trial = _tangential(s.forces, s.normal) + tile.tangential_stiffness_n_m[:, None] * towards_anchor
-    sticks = frictional & (np.linalg.norm(trial, axis=1) <= limit * (1 + 1e-9))
-    slips = frictional & ~sticks
-    direction = _unit(trial)
-    turning = slips & ~s.stick & (np.linalg.norm(direction - s.slip_direction, axis=1) > SLIP_DIRECTION_TOLERANCE)
-    lagging = slips & ~s.stick & (np.abs(limit - s.slip_force) > SLIP_DIRECTION_TOLERANCE * limit)
-    switched = frictional & (sticks != s.stick)
-    s.switches += switched & sticks
-    cycling = frictional & (s.switches > MAX_STICK_SLIP_SWITCHES)
-    s.grazing |= cycling
-    s.slip_force = limit
-    if not (switched.any() or turning.any() or lagging.any()):
-        return False
     # A node that was slipping turns only part of the way to its new trial direction, and less each time its
     # turn reverses: followed in full, the directions of a whole contact in slip (a slide) flip between the
     # two sides of their anchors for ever. In full slip nothing holds the contact sideways but the probe's
     # end fillets, so a small sideways component of the friction moves it far, which turns the trial
     # directions back further still (an unstable fixed point: a gain above one, damped by the relaxation).
-    continuing = slips & ~s.stick
-    turn = np.where(continuing[:, None], direction - s.slip_direction, 0.0)
-    reversing = continuing & (np.einsum("ij,ij->i", turn, s.last_turn) < 0)
-    s.relaxation = np.where(reversing, np.maximum(s.relaxation / 2, MIN_SLIP_RELAXATION),
-                            np.where(continuing, np.minimum(s.relaxation * 1.5, INITIAL_SLIP_RELAXATION),
-                                     s.relaxation))
-    s.last_turn = turn
-    s.slip_direction[slips] = np.where(s.stick[slips, None], direction[slips],
-                                       _unit(s.slip_direction[slips] + s.relaxation[slips, None] * turn[slips]))
-    s.stick = np.where(frictional, sticks, s.stick)
+    return _return_mapping_kernel(friction.tau0_pa * tile.load_area_m2, friction.alpha,
+                                  tile.tangential_stiffness_n_m, deformed, pulling, s.active, s.grazing, s.stick,
+                                  s.normal, s.targets, s.forces, s.normal_force, s.slip_direction, s.slip_force,
+                                  s.switches, s.relaxation, s.last_turn)
+
+
+@numba.njit(cache=True)
+def _return_mapping_kernel(adhesion_n, alpha, tangential_stiffness, deformed, pulling, active, grazing, stick,
+                           normal, targets, forces, normal_force, slip_direction, slip_force, switches, relaxation,
+                           last_turn):
+    """`_return_mapping` node by node; updates the state arrays in place (one pass to test, one to move)."""
+    n = active.shape[0]
+    frictional_nodes = np.zeros(n, np.bool_)
+    sticks = np.zeros(n, np.bool_)
+    slips = np.zeros(n, np.bool_)
+    direction = np.zeros((n, 3))
+    trial = np.empty(3)
+    changed = False
+    for i in range(n):
+        limit = adhesion_n[i] + alpha * max(normal_force[i], 0.0)
+        frictional = active[i] and not grazing[i] and not pulling[i]
+        frictional_nodes[i] = frictional
+        force_normal = forces[i, 0] * normal[i, 0] + forces[i, 1] * normal[i, 1] + forces[i, 2] * normal[i, 2]
+        gap_normal = 0.0
+        if not stick[i]:
+            for a in range(3):
+                gap_normal += (targets[i, a] - deformed[i, a]) * normal[i, a]
+        for a in range(3):
+            towards_anchor = 0.0 if stick[i] else targets[i, a] - deformed[i, a] - gap_normal * normal[i, a]
+            trial[a] = forces[i, a] - force_normal * normal[i, a] + tangential_stiffness[i] * towards_anchor
+        length = math.sqrt(trial[0] ** 2 + trial[1] ** 2 + trial[2] ** 2)
+        if length > 0:
+            for a in range(3):
+                direction[i, a] = trial[a] / length
+        sticks[i] = frictional and length <= limit * (1 + 1e-9)
+        slips[i] = frictional and not sticks[i]
+        if slips[i] and not stick[i]:
+            turned = math.sqrt((direction[i, 0] - slip_direction[i, 0]) ** 2
+                               + (direction[i, 1] - slip_direction[i, 1]) ** 2
+                               + (direction[i, 2] - slip_direction[i, 2]) ** 2)
+            if turned > SLIP_DIRECTION_TOLERANCE or abs(limit - slip_force[i]) > SLIP_DIRECTION_TOLERANCE * limit:
+                changed = True
+        if frictional and sticks[i] != stick[i]:
+            changed = True
+            if sticks[i]:
+                switches[i] += 1
+        if frictional and switches[i] > MAX_STICK_SLIP_SWITCHES:
+            grazing[i] = True
+        slip_force[i] = limit
+    if not changed:
+        return False
+    for i in range(n):
+        continuing = slips[i] and not stick[i]
+        turn = np.zeros(3)
+        if continuing:
+            for a in range(3):
+                turn[a] = direction[i, a] - slip_direction[i, a]
+            if turn[0] * last_turn[i, 0] + turn[1] * last_turn[i, 1] + turn[2] * last_turn[i, 2] < 0:
+                relaxation[i] = max(relaxation[i] / 2, MIN_SLIP_RELAXATION)
+            else:
+                relaxation[i] = min(relaxation[i] * 1.5, INITIAL_SLIP_RELAXATION)
+        for a in range(3):
+            last_turn[i, a] = turn[a]
+        if slips[i]:
+            if stick[i]:
+                for a in range(3):
+                    slip_direction[i, a] = direction[i, a]
+            else:
+                moved = np.empty(3)
+                for a in range(3):
+                    moved[a] = slip_direction[i, a] + relaxation[i] * turn[a]
+                length = math.sqrt(moved[0] ** 2 + moved[1] ** 2 + moved[2] ** 2)
+                for a in range(3):
+                    slip_direction[i, a] = moved[a] / length if length > 0 else 0.0
+        if frictional_nodes[i]:
+            stick[i] = sticks[i]
     return True
 
 
 def _tangential(vectors: np.ndarray, normals: np.ndarray) -> np.ndarray:
     return vectors - np.einsum("ij,ij->i", vectors, normals)[:, None] * normals
-
-
-def _unit(vectors: np.ndarray) -> np.ndarray:
-    length = np.linalg.norm(vectors, axis=1, keepdims=True)
-    return np.divide(vectors, length, out=np.zeros_like(vectors), where=length > 0)
 
 
 def _solve_linear(block: np.ndarray, x: np.ndarray, s: _ActiveSet, active: np.ndarray,
@@ -469,7 +549,7 @@ def _solve_linear(block: np.ndarray, x: np.ndarray, s: _ActiveSet, active: np.nd
     if friction is not None:
         slipping = ~stuck & ~s.grazing[active]
         friction_force[slipping] = s.slip_force[active[slipping], None] * s.slip_direction[active[slipping]]
-    forces, normal_force = _held_and_normal_forces(np.ascontiguousarray(block), normal, stuck, required,
+    forces, normal_force = _held_and_normal_forces(block, normal, stuck, required,
                                                    held_displacement, friction_force)
     s.forces[active] = forces
     s.normal_force[active] = normal_force
