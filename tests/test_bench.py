@@ -1,6 +1,7 @@
 """`deformus bench --quick`: every section runs and reports numbers a reader can trust the shape of."""
 import json
 
+import numpy as np
 import pytest
 
 from deformus_ros.bench import run_bench
@@ -38,3 +39,15 @@ def test_every_section_has_rows_with_times(report):
     effects = {r["variant"]: r for r in results["sections"]["Effects"]["rows"]}
     assert "contact" not in effects["deformation off"]["stages"].split()
     assert "friction" not in effects["friction off"]["stages"].split()
+
+
+def test_the_bench_reports_how_busy_the_machine_was():
+    from deformus_ros.bench import cpu_counters, cpu_note
+
+    # 60 busy, 10 idle, 30 stolen ticks: 60 / 10 / 30 %, times inflated by 1 / 0.7
+    note = cpu_note(np.array([100.0, 100.0, 100.0]), np.array([160.0, 110.0, 130.0]))
+    assert note == ["CPU during this section: 60 % busy, 10 % idle, 30 % stolen by the hypervisor (ready to run "
+                    "while the host ran other machines: times grow by about 1.43x)."]
+    assert cpu_note(None, None) == [] and cpu_note(np.ones(3), np.ones(3)) == []
+    counters = cpu_counters()
+    assert counters is None or (counters.shape == (3,) and np.all(counters >= 0))

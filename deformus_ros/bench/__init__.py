@@ -31,6 +31,30 @@ def machine() -> dict:
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
 
 
+def cpu_counters() -> np.ndarray | None:
+    """The machine's CPU time so far, (busy, idle, steal) in clock ticks summed over its cores (Linux
+    /proc/stat; None elsewhere). Steal is time this virtual machine's cores were ready to run while the host
+    ran other machines."""
+    try:
+        with open("/proc/stat") as f:
+            fields = [int(v) for v in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return None
+    user, nice, system, idle, iowait, irq, softirq, steal = fields
+    return np.array([user + nice + system + irq + softirq, idle + iowait, steal], dtype=float)
+
+
+def cpu_note(before: np.ndarray | None, after: np.ndarray | None) -> list[str]:
+    """How busy the machine was between two `cpu_counters`, so that a slow section on a shared machine
+    shows as such: a bench's times grow by about 1 / (1 - steal)."""
+    if before is None or after is None or not np.sum(after - before) > 0:
+        return []
+    busy, idle, steal = (after - before) / np.sum(after - before)
+    return [f"CPU during this section: {100 * busy:.0f} % busy, {100 * idle:.0f} % idle, {100 * steal:.0f} % "
+            "stolen by the hypervisor (ready to run while the host ran other machines: times grow by about "
+            f"{1 / max(1 - steal, 1e-9):.2f}x)."]
+
+
 def median_seconds(function, repeats: int) -> tuple[float, object]:
     """Median wall time of `repeats` calls (after one untimed call that absorbs compilation and caches)."""
     result = function()
@@ -53,8 +77,9 @@ def run_bench(quick: bool, out_dir: Path) -> int:
               "Times are medians of repeated runs, JIT compilation excluded (reported apart).", ""]
     for name, section in sections.SECTIONS:
         print(f"== {name}", flush=True)
-        start = time.perf_counter()
+        start, counters = time.perf_counter(), cpu_counters()
         rows, notes = section(quick)
+        notes = notes + cpu_note(counters, cpu_counters())
         results["sections"][name] = {"rows": rows, "notes": notes, "seconds": time.perf_counter() - start}
         table = markdown_table(rows)
         print(table, flush=True)

@@ -8,7 +8,7 @@ import numpy as np
 from . import PAPER_TABLE_1, median_seconds
 from .anatomy import anatomy
 from ..experiments import SPECKLE_REGION_M
-from .effects import warm_frames
+from .effects import refusal_note, warm_frames
 from ..imaging import simulate_image, warm_up
 from ..metrics import envelope_snr, rayleigh_kl_divergence
 from ..paths import default_scene_path
@@ -54,7 +54,7 @@ def end_to_end(quick: bool):
     """Whole frames (back-projection, contact, deformed scatterers, image) per preset, on the paper's
     configuration (1 mm slab, 12.9k scatterers) and on the default scene (5 mm slab)."""
     from ..trajectory import paper_indentation_sequence
-    rows = []
+    rows, refused = [], []
     presets_ = ("preview", "fast") if quick else ("preview", "fast", "reference")
     for config, overrides in (("paper (1 mm slab)", ["acquisition.elevation_slab_mm=1"]), ("default (5 mm slab)", [])):
         scene = _scene(*overrides)
@@ -62,13 +62,16 @@ def end_to_end(quick: bool):
         for preset in presets_:
             if preset == "reference" and config.startswith("default"):
                 continue  # minutes per frame: the paper configuration row says enough
-            frames = warm_frames(scene, preset, poses)
+            frames, preset_refused = warm_frames(scene, preset, poses)
+            refused += [f"{config}, {preset}: {reason}" for reason in preset_refused]
             totals = [f.total_seconds for f in frames]
             rows.append({"configuration": config, "preset": preset, "frames": len(frames),
+                         "refused": len(preset_refused),
                          "s/frame (median)": float(np.median(totals)), "frames/s": 1 / float(np.median(totals)),
                          "scatterers imaged": int(np.median([len(f.amplitudes) for f in frames]))})
     return rows, ["The paper's sec. 3.2 sequence (30 deg tilt, 0..4 mm indentation, friction on): every stage "
-                  "included, compilation and FEM precompute excluded."]
+                  "included, compilation and FEM precompute excluded; medians over the frames simulated."
+                  ] + refusal_note(refused)
 
 
 def density(quick: bool):
