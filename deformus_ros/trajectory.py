@@ -143,9 +143,11 @@ def paper_indentation_sequence(scene: Scene, frames: int = 5, step_mm: float = 1
     laterally and indenting `step_mm` further along its normal, with hand-like noise: each frame's motion
     scaled by 1 ± `position_jitter` and its orientation perturbed by up to ± `orientation_jitter_deg` about
     each axis (uniform, fixed seed). Frame 0 just touches (the undeformed reference); frame k is indented
-    k steps, so five frames reach 4 mm. The linear model inverts elements at the fillet's edge from about
-    3.9 mm (min det F -0.09 there; 0.06 at 3.1 mm) and refuses that frame; `mechanics.model: neo_hookean`
-    solves it. Returned in the phantom frame (frame_id 'phantom')."""
+    k steps, so five frames reach 4 mm. With friction carried from frame to frame the touching end drags the
+    skin it holds 1 mm further each frame; by 3.9 mm that shear inverts elements at the fillet's edge in the
+    linear model (min det F -0.09; 0.06 at 3.1 mm; frictionless, or each frame on its own, 0.21 and 0.14), so
+    that frame is refused; `mechanics.model: neo_hookean` (frictionless) solves it. Returned in the phantom frame
+    (frame_id 'phantom')."""
     from .backprojection import back_project
     rng = np.random.default_rng(seed)
     vessel = np.asarray(scene.inclusions[0].center_m) if scene.inclusions else np.array([0, 0, -0.012])
