@@ -267,7 +267,9 @@ def main(argv: list[str] | None = None) -> int:
     _scene_arguments(p)
     p.add_argument("--out", type=Path, default=Path("out/demo"))
     p.add_argument("--preset", choices=("reference", "fast", "preview"), default=None)
-    p.add_argument("--frames", type=int, default=5)
+    # 0..3 mm: with friction carried along, the linear model refuses the sequence's 4 mm frame (see
+    # trajectory.paper_indentation_sequence); --frames 5 shows that refusal
+    p.add_argument("--frames", type=int, default=4)
     p.add_argument("--sweep", action="store_true",
                    help="instead: the freehand sweep along the vessel (50 mm at 3 mm), force and depth plotted")
     p.set_defaults(run=cmd_demo)
