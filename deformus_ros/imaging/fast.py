@@ -55,12 +55,13 @@ def transmit_aperture(xd: Transducer, x, depth, angles, runs) -> np.ndarray:
     return out
 
 
-def plane_wave_transmit(xd: Transducer, pos, angles, elevation: bool, runs):
+def plane_wave_transmit(xd: Transducer, pos, angles, elevation: bool, runs, band):
     """Narrow-band transmit field at fc of each steered plane wave at each scatterer, by stationary phase
     over the coupled parts of the aperture (`runs`, see `coupled_runs`): sum_e P_ie exp(i k c delay_e) ~
     (1/pitch) P(x*) sqrt(pi / phi'') sum_runs F(u_a, u_b) exp(i phi*), x* the element the front comes from,
     F the Fresnel integral across a run's edges (1 + i inside its insonified zone, a taper and the edge
-    wave outside it). Returns the field (N, A) and the first arrival over the runs (N, A)."""
+    wave outside it). `band`: `narrow_band_table` of these points. Returns the field (N, A) and the first
+    arrival over the runs (N, A)."""
     k = 2 * np.pi * xd.fc / xd.c
     depth = np.maximum(np.hypot(pos[:, 2], pos[:, 1]), xd.small_distance)  # 3-D path in the x-z plane
     sines, cosines = np.sin(angles), np.cos(angles)
@@ -79,7 +80,7 @@ def plane_wave_transmit(xd: Transducer, pos, angles, elevation: bool, runs):
         factor = np.empty((len(pos), len(unique_cosines)), np.complex128)
         group_path = np.empty(factor.shape)
         elevation_factors(k, pos[:, 1].copy(), depth[:, None] / unique_cosines[None, :], xd.inv_focus,
-                          xd.height, *narrow_band_table(xd, pos, angles), factor, group_path)
+                          xd.height, *band, factor, group_path)
         field *= factor[:, which]
         arrival += group_path[:, which] / xd.c
     return field, arrival
@@ -117,7 +118,8 @@ def fast_iq(xd: Transducer, pos, rc, angles, grid: Grid, elevation: bool, f_numb
     widest = float(np.max(reach))
     first = np.searchsorted(pos[:, 0], xd.element_x - widest, side="left").astype(np.int64)
     last = np.searchsorted(pos[:, 0], xd.element_x + widest, side="right").astype(np.int64)
-    tx_weight, tx_delay = plane_wave_transmit(xd, pos, angles, elevation, runs)
+    band = narrow_band_table(xd, pos, angles)
+    tx_weight, tx_delay = plane_wave_transmit(xd, pos, angles, elevation, runs, band)
     tx_weight *= np.where(pos[:, 2] >= 0, rc, 0.0)[:, None] * (1.0 if elevation else xd.element_width)
 
     # impulses on a padded window (echoes just outside it still ring into it), then one FFT convolution per
@@ -131,7 +133,7 @@ def fast_iq(xd: Transducer, pos, rc, angles, grid: Grid, elevation: bool, f_numb
                              xd.element_x, np.asarray(coupled, float), xd.sub_offset, 2 * np.pi * xd.fc / xd.c,
                              xd.seg_length, xd.small_distance, 1.0 if elevation else 0.5,
                              xd.atten_np_m_hz * xd.fc, elevation, xd.inv_focus, xd.height,
-                             *narrow_band_table(xd, pos, angles))
+                             *band)
     spectrum = scipy.fft.fft(buf, axis=-1, workers=worker_threads())
     t = grid.t_first + np.arange(grid.n_samples) / xd.fs
     # path length ~ c t less half the largest steering delay (the front leaves the array over that time)
