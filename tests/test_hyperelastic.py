@@ -12,6 +12,7 @@ from deformus_ros.mechanics.hyperelastic import neo_hookean
 from deformus_ros.pipeline import Simulator
 from deformus_ros.pose import tilted_pose_mm
 from deformus_ros.scene import load_scene
+from deformus_ros.trajectory import paper_indentation_sequence
 
 YOUNG_PA, POISSON = 20e3, 0.45
 MU = YOUNG_PA / (2 * (1 + POISSON))
@@ -141,6 +142,19 @@ def test_a_deeper_frame_passes_every_check_and_a_warm_start_gives_the_same_solut
     assert result.normal_force_n > linear.normal_force_n  # neo-Hookean stiffens in compression
     again, _ = large_contact.solve_large_contact(mechanics, scene, pose, bp, equilibrium)
     assert abs(again.normal_force_n / result.normal_force_n - 1) < 1e-6
+
+
+def test_a_probe_that_only_touches_the_skin_gets_the_unloaded_tissue(coarse):
+    """The paper's first frame touches the skin at 30 deg without pressing it: no force, no displacement
+    (this frame used to be refused as "no node stays in contact")."""
+    scene, mechanics = coarse
+    pose = paper_indentation_sequence(scene, frames=1)[0].to_pose()
+    bp = back_project(scene.probe, scene.box, pose)
+    assert bp.in_contact and bp.indentation_m < 1e-12
+    result, equilibrium = large_contact.solve_large_contact(mechanics, scene, pose, bp)
+    assert result.problems == [] and result.converged
+    assert result.normal_force_n == 0.0 and not result.active.any()
+    assert not np.any(equilibrium.displacement)
 
 
 def test_beyond_its_reach_the_model_refuses_clearly(coarse):

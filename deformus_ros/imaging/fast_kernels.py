@@ -10,6 +10,7 @@ import numba
 import numpy as np
 import scipy.special
 
+from .grid_kernels import first_arrival_path
 from .transducer_kernels import band_elevation_factor, sub_element_geometry
 
 
@@ -166,13 +167,7 @@ def plane_wave_fields(x, depth, sines, cosines, offsets, sub_arrays, k, pitch, s
             field[i, a] = (element * sub_arrays[a] / pitch * math.sqrt(math.pi / curvature)
                            * aperture_factor(x[i], d, s, co, k, run_lo, run_hi)
                            * cmath.exp(complex(-atten_np_m * path, phase)))
-            foot = x[i] - d * s / co
             first = math.inf
             for r in range(arrival_lo.shape[0]):
-                if arrival_lo[r] <= foot <= arrival_hi[r]:
-                    distance = x[i] * s + d * co - offsets[a]
-                else:
-                    edge = min(max(foot, arrival_lo[r]), arrival_hi[r])
-                    distance = edge * s - offsets[a] + math.hypot(x[i] - edge, d)
-                first = min(first, distance)
+                first = min(first, first_arrival_path(x[i], d, s, co, offsets[a], arrival_lo[r], arrival_hi[r]))
             arrival[i, a] = first / c

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..scene import Acquisition, Probe
+from .grid_kernels import first_arrival_paths
 from .transducer import Transducer, pulse_support, transducer
 
 
@@ -28,20 +29,16 @@ class Grid:
     read_last: np.ndarray  # (E,) upper bound
 
 
-def plane_wave_arrival(xd: Transducer, angle: float, x, z, edges=None):
-    """First arrival of the plane wave steered by `angle` at (x, z): the envelope of the wavelets of a
-    continuous aperture from edges[0] to edges[1] (min over it of delay + distance; default: the whole
-    array), i.e. the plane front inside the insonified zone and the edge's circular wave outside it, as
-    DASMTX computes it. The delays are the whole array's whatever the edges."""
+def plane_wave_arrival(xd: Transducer, angle: float, x, z):
+    """First arrival of the plane wave steered by `angle` at (x, z) from the whole array's continuous
+    aperture (`grid_kernels.first_arrival_path`)."""
     s, co = math.sin(angle), math.cos(angle)
     offset = min(xd.element_x[0] * s, xd.element_x[-1] * s)
-    xa, xb = (xd.element_x[0], xd.element_x[-1]) if edges is None else edges
     x, z = np.broadcast_arrays(np.asarray(x, float), np.asarray(z, float))
-    foot = x - z * math.tan(angle)
-    edge = np.clip(foot, xa, xb)
-    inside = (foot >= xa) & (foot <= xb)
-    d = np.where(inside, x * s + z * co - offset, edge * s - offset + np.hypot(x - edge, z))
-    return d / xd.c
+    path = np.empty(x.size)
+    first_arrival_paths(np.ascontiguousarray(x).reshape(-1), np.ascontiguousarray(z).reshape(-1), s, co,
+                        offset, float(xd.element_x[0]), float(xd.element_x[-1]), path)
+    return path.reshape(x.shape) / xd.c
 
 
 @functools.lru_cache(maxsize=8)

@@ -171,12 +171,8 @@ class _TileSolver:
         residual_tolerance = RESIDUAL_TOLERANCE if final else INTERMEDIATE_RESIDUAL_TOLERANCE
         penetration_tolerance = PENETRATION_TOLERANCE_M if final else INTERMEDIATE_PENETRATION_M
         x_ref = self.tile.points_m
-        # The first constraints as the linear model's: a node inside the probe moves along the normal of the
-        # probe's lower surface above it by its overlap along the beam (a closest point from deep inside the
-        # fillet would send it sideways).
-        overlap, normal = indenter.project(x_ref + u[self.tile_dofs])
-        active = overlap > -penetration_tolerance  # inside the probe, or on it (a warm start)
-        required = np.where(active, overlap, 0.0) * (normal @ indenter.beam)
+        # Nodes on the probe count too: a warm start's contact.
+        active, required, normal = self._first_constraints(indenter, u, -penetration_tolerance)
         distance = -required  # the violation the first step removes, as the merit sees it
         multiplier = np.zeros(len(active))
         force, tangent, _, _ = self.model.evaluate(u)
@@ -193,7 +189,15 @@ class _TileSolver:
                 active = (active & ~pulling) | penetrating
                 required = -distance
             if not active.any():
-                raise ContactError("neo-Hookean contact: no node stays in contact with the probe")
+                # Nothing holds the tissue, which carries no other load: it springs back to its stress-free
+                # state, where the probe may still overlap some nodes (a probe only touching the skin, or
+                # lifted from a deeper frame: then it does not).
+                u = np.zeros_like(u)
+                active, required, normal = self._first_constraints(indenter, u, penetration_tolerance)
+                if not active.any():
+                    return u, iteration - 1
+                distance, multiplier = -required, np.zeros(len(active))
+                force, tangent, _, _ = self.model.evaluate(u)
             dofs = self.tile_dofs[active]
             constrained = np.zeros(self.model.n_dofs)
             constrained[dofs] = required[active, None] * normal[active]
@@ -216,6 +220,15 @@ class _TileSolver:
             multiplier = np.where(active, np.einsum("ij,ij->i", force[self.tile_dofs], normal), 0.0)
         raise ContactError(f"neo-Hookean contact did not converge in {MAX_NEWTON_ITERATIONS} Newton iterations "
                            f"(residual {np.linalg.norm(residual) / scale:.2g} of the contact force)")
+
+    def _first_constraints(self, indenter, u, min_overlap_m):
+        """The first active set as the linear model's: a node that overlaps the probe by more than
+        `min_overlap_m` along the beam moves along the normal of the probe's lower surface above it by that
+        overlap (a closest point from deep inside the fillet would send it sideways).
+        Returns (active, required normal displacement, normal)."""
+        overlap, normal = indenter.project(self.tile.points_m + u[self.tile_dofs])
+        active = overlap > min_overlap_m
+        return active, np.where(active, overlap, 0.0) * (normal @ indenter.beam), normal
 
     def _merit(self, force, distance, normal, active) -> float:
         """How far a state is from the solution for the current active set: the projected residual and the
