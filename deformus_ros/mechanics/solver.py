@@ -12,10 +12,13 @@ import ctypes
 import os
 
 # Frames must be bit-identical run to run. MKL (PARDISO) otherwise picks its thread count and code path
-# at run time, by load and CPU, and reorders its sums; fix both before pypardiso loads MKL.
-os.environ.setdefault("MKL_NUM_THREADS", "1")
+# at run time, by load and CPU, and reorders its sums; fix both before pypardiso loads MKL. Two threads
+# halve a tile's Schur complement (10.3 -> 5.9 s on the default mesh, 2 cores); PARDISO runs them in its
+# conditional-numerical-reproducibility mode (iparm[33]), whose results depend on the thread count only.
+os.environ.setdefault("MKL_NUM_THREADS", "2")
 os.environ.setdefault("MKL_DYNAMIC", "FALSE")
 os.environ.setdefault("MKL_CBWR", "COMPATIBLE")
+_MKL_THREADS = int(os.environ["MKL_NUM_THREADS"])
 
 import numpy as np  # noqa: E402
 import scipy.linalg  # noqa: E402
@@ -50,6 +53,7 @@ class _Pardiso:
         self.iparm[0] = 1  # the values below replace the defaults
         self.iparm[1] = 2  # METIS nested dissection (serial: the same ordering every run)
         self.iparm[9] = 8  # pivot perturbation 1e-8
+        self.iparm[33] = _MKL_THREADS  # reproducible (CNR) with this many threads
         self.iparm[34] = 1  # zero-based indices
         upper = sp.triu(matrix, format="csr")
         upper.sort_indices()
