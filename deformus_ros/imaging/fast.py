@@ -65,7 +65,7 @@ def plane_wave_transmit(xd: Transducer, pos, angles, elevation: bool, runs, band
     k = 2 * np.pi * xd.fc / xd.c
     depth = np.maximum(np.hypot(pos[:, 2], pos[:, 1]), xd.small_distance)  # 3-D path in the x-z plane
     sines, cosines = np.sin(angles), np.cos(angles)
-    offsets = np.minimum(xd.element_x[0] * sines, xd.element_x[-1] * sines)
+    offsets = xd.steering_origin_m(sines)
     sub_arrays = np.mean(np.cos(k * xd.sub_offset[:, None] * sines[None, :]), axis=0)
     runs = runs or [(0, len(xd.element_x) - 1)]
     field = np.empty((len(pos), len(angles)), np.complex128)

@@ -33,7 +33,7 @@ def plane_wave_arrival(xd: Transducer, angle: float, x, z):
     """First arrival of the plane wave steered by `angle` at (x, z) from the whole array's continuous
     aperture (`grid_kernels.first_arrival_path`)."""
     s, co = math.sin(angle), math.cos(angle)
-    offset = min(xd.element_x[0] * s, xd.element_x[-1] * s)
+    offset = float(xd.steering_origin_m(s))
     x, z = np.broadcast_arrays(np.asarray(x, float), np.asarray(z, float))
     path = np.empty(x.size)
     first_arrival_paths(np.ascontiguousarray(x).reshape(-1), np.ascontiguousarray(z).reshape(-1), s, co,

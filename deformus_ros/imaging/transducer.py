@@ -69,6 +69,11 @@ class Transducer:
         _, h = scipy.signal.freqz(b, a, worN=2 * np.pi * (np.asarray(f, dtype=float) - self.fc) / self.fs)
         return np.abs(h) ** 2
 
+    def steering_origin_m(self, sines):
+        """c x the time the first element fires in a plane wave of each steering sine: the smallest
+        x_e sin(theta), at one end of the array (the origin the arrival and delay formulas subtract)."""
+        return np.minimum(self.element_x[0] * sines, self.element_x[-1] * sines)
+
     def plane_wave_delays(self, angles):
         """Transmit delays (A, E) of steered plane waves: x_e sin(theta) / c less their minimum."""
         d = np.sin(np.asarray(angles))[:, None] * self.element_x[None, :] / self.c
