@@ -89,6 +89,13 @@ def test_mesh_conforms_to_the_vessel_and_is_cached(scene):
     assert abs(volume[mesh.labels == wall].sum() / exact_wall - 1) < 0.03  # conforming, not staircased
     assert abs(volume.sum() / (0.06 ** 3 - math.pi * 2e-3 ** 2 * 0.06) - 1) < 0.01
     assert mesh.quality.min_gamma > 0.1 and mesh.quality.n_poor == 0
+    # at least scene.mesh.elements_across_wall (2) elements across the 1 mm wall, so that linear tetrahedra
+    # do not bend too stiffly: a wall element spans about half the wall radially, not the whole of it
+    corners = mesh.nodes_m[mesh.tets[mesh.labels == wall]]
+    radius = np.hypot(corners[..., 0], corners[..., 2] + 12e-3)
+    radial_span = radius.max(axis=1) - radius.min(axis=1)
+    assert scene.mesh.elements_across_wall == 2
+    assert np.median(radial_span) < 0.6e-3
     again = build_mesh(scene)
     assert np.array_equal(again.nodes_m, mesh.nodes_m) and np.array_equal(again.tets, mesh.tets)
 

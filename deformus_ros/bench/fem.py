@@ -70,11 +70,19 @@ def _accuracy(scene, mechanics) -> dict:
                 contact_area_m2=result.contact_area_m2)
 
 
-def configurations(quick: bool) -> list[tuple[str, int]]:
-    """(mesh level, element order), the last the reference the others are compared with."""
+def configurations(quick: bool) -> list[tuple[str, int, int]]:
+    """(mesh level, element order, elements across the vessel wall), the last the reference the others are
+    compared with (0 across: the level's sizes only, about one element across the wall). Quadratic elements
+    bend well with one across the wall, linear ones do not (default P1 with 0 shows what the default's two
+    buy)."""
     if quick:
-        return [("coarse", 1), ("default", 1), ("coarse", 2)]
-    return [("coarse", 1), ("default", 1), ("fine", 1), ("coarse", 2), ("default", 2)]
+        return [("coarse", 1, 0), ("default", 1, 2), ("coarse", 2, 0)]
+    return [("coarse", 1, 0), ("default", 1, 0), ("default", 1, 2), ("fine", 1, 2), ("coarse", 2, 0),
+            ("default", 2, 0)]
+
+
+def _name(level: str, order: int, across: int) -> str:
+    return f"{level} P{order}" + (f", {across} across wall" if across else "")
 
 
 def run(quick: bool = False) -> dict:
@@ -92,9 +100,10 @@ def run(quick: bool = False) -> dict:
         previous = os.environ.get("DEFORMUS_CACHE")
         os.environ["DEFORMUS_CACHE"] = cache
         try:
-            for level, order in configs:
-                name = f"{level} P{order}"
-                scene = load_scene(default_scene_path(), [f"mesh.level={level}", f"mesh.element_order={order}"])
+            for level, order, across in configs:
+                name = _name(level, order, across)
+                scene = load_scene(default_scene_path(), [f"mesh.level={level}", f"mesh.element_order={order}",
+                                                          f"mesh.elements_across_wall={across}"])
                 assembly._MEMORY.clear()
                 start = time.perf_counter()
                 mechanics = assembly.precompute(scene)
@@ -134,7 +143,7 @@ def run(quick: bool = False) -> dict:
             else:
                 os.environ["DEFORMUS_CACHE"] = previous
             assembly._MEMORY.clear()
-    reference = f"{configs[-1][0]} P{configs[-1][1]}"
+    reference = _name(*configs[-1])
     finest = vessel_u[reference]
     scale = np.nanmax(np.linalg.norm(finest, axis=1))
     for name, row in rows.items():
@@ -168,7 +177,7 @@ def mesh_level_rows(quick: bool):
 
 def _print(report: dict) -> None:
     for name, r in report["levels"].items():
-        print(f"{name:11} {r['dofs']:7d} DOFs, tile {r['condensed_dofs']:5d}, precompute {r['precompute_s']:6.1f} s, "
+        print(f"{name:27} {r['dofs']:7d} DOFs, tile {r['condensed_dofs']:5d}, precompute {r['precompute_s']:6.1f} s, "
               f"frame {r['frame_ms']:6.1f} ms, force {r['force_n']:.4f} N ({r['force_n_error']:+.1%}), vessel uz "
               f"{r['vessel_uz_m_error']:+.1%}, squeeze {r['lumen_squeeze']:.3f} ({r['lumen_squeeze_error']:+.1%}), "
               f"area {r['contact_area_m2_error']:+.1%}")

@@ -23,7 +23,7 @@ from ..paths import cache_dir
 from ..scene import Scene, tissue_labels
 from .skin_mesh import onto_skin, signed_volumes, skin_error_m, tet_gamma
 
-MESH_FORMAT_VERSION = 3
+MESH_FORMAT_VERSION = 4
 # (element size under the top surface, element size far from it), metres. The probe can touch the top
 # anywhere, and everything the imaging sees lies below where it touches.
 LEVEL_SIZES_M = {"coarse": (2.5e-3, 12e-3), "default": (1.5e-3, 9e-3), "fine": (1.0e-3, 7e-3)}
@@ -68,7 +68,10 @@ class TetMesh:
 
 
 def mesh_key(scene: Scene, embed_circles_m: tuple = (), refine_half_extent_m: tuple | None = None) -> str:
-    base = scene.section_hash("phantom", "inclusions", "materials", "mesh", "probe")
+    # the mesh settings as resolved (defaults included), not only as written
+    base = scene.section_hash("phantom", "inclusions", "materials", "probe") + f"-{scene.mesh.level}"
+    if scene.mesh.elements_across_wall and any(inc.wall_thickness_m for inc in scene.inclusions):
+        base += f"-w{scene.mesh.elements_across_wall}"
     if not embed_circles_m and refine_half_extent_m is None:
         return f"v{MESH_FORMAT_VERSION}-{base}"
     extra = json.dumps([[list(map(float, c)) for c in embed_circles_m],
@@ -129,23 +132,35 @@ def _generate(scene: Scene, embed_circles_m, refine_half_extent_m, key: str) -> 
         occ = gmsh.model.occ
         box_tag = occ.addBox(*lo, *(hi - lo))
         on_skin = scene.label_volume is not None
-        tools = [] if on_skin else [(3, t) for inc in scene.inclusions for t in inc.mesher_volumes(occ, box)]
+        tools, walls = [], []  # walls: (index of the wall's volume in tools, how many volumes, size)
+        for inc in [] if on_skin else scene.inclusions:
+            volumes = inc.mesher_volumes(occ, box)
+            if inc.wall_thickness_m and scene.mesh.elements_across_wall:
+                walls.append((len(tools), len(volumes),
+                              min(h_fine, inc.wall_thickness_m / scene.mesh.elements_across_wall)))
+            tools += [(3, t) for t in volumes]
         tools += [(2, occ.addDisk(cx, cy, 0.0, r, r)) for cx, cy, r in embed_circles_m]
-        if tools:
-            occ.fragment([(3, box_tag)], tools)
+        pieces = occ.fragment([(3, box_tag)], tools)[1][1:] if tools else []  # each tool's pieces
         occ.synchronize()
         _remove_outside(gmsh, lo, hi)
+        kept = set(gmsh.model.getEntities(3))
+        wall_volumes = []
+        for first, count, size in walls:
+            inner = set().union(*pieces[first + 1: first + count])
+            tags = [tag for dim, tag in sorted(set(pieces[first]) - inner) if (dim, tag) in kept]
+            if tags:
+                wall_volumes.append((tags, size))
         rims = [tag for _, tag in gmsh.model.getEntities(1)
                 if any(_is_circle(gmsh, tag, circle) for circle in embed_circles_m)]
 
         h_far = max(h_far, float(np.max(hi - lo)) / FAR_SIZE_FRACTION)
         refined = (hi[:2] if refine_half_extent_m is None
                    else np.minimum(np.asarray(refine_half_extent_m, dtype=float), hi[:2]))
-        _grade_from_top(gmsh.model.mesh.field, refined, lo, hi, h_fine, h_far, rims)
+        _grade_from_top(gmsh.model.mesh.field, refined, lo, hi, h_fine, h_far, rims, wall_volumes)
         gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
         gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
         gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", ELEMENTS_PER_CIRCLE)
-        gmsh.option.setNumber("Mesh.MeshSizeMin", h_fine / RIM_REFINEMENT)
+        gmsh.option.setNumber("Mesh.MeshSizeMin", min([h_fine / RIM_REFINEMENT] + [s for _, s in wall_volumes]))
         gmsh.option.setNumber("Mesh.MeshSizeMax", h_far)
         gmsh.option.setNumber("Mesh.Algorithm3D", 1)
         gmsh.option.setNumber("Mesh.Optimize", 1)
@@ -197,13 +212,22 @@ def _is_circle(gmsh, curve: int, circle) -> bool:
             and abs(xmax - (cx + r)) < slack and abs(ymin - (cy - r)) < slack and abs(ymax - (cy + r)) < slack)
 
 
-def _grade_from_top(field, refined_half_extent, lo, hi, h_fine: float, h_far: float, rims=()) -> None:
+def _grade_from_top(field, refined_half_extent, lo, hi, h_fine: float, h_far: float, rims=(),
+                    wall_volumes=()) -> None:
     """Element size h_fine under the refined part of the top (|x|, |y| <= `refined_half_extent`, down to
     REFINE_DEPTH_M), doubling every GRADING_LAYERS elements
     away from it, up to h_far: geometric grading, so a large block costs little beyond its refined part.
     Embedded circles (a flat punch's rim: a stress singularity the rounded probe does not have) get
-    RIM_REFINEMENT times smaller elements at the rim, graded back to h_fine over RIM_LAYERS fine sizes."""
+    RIM_REFINEMENT times smaller elements at the rim, graded back to h_fine over RIM_LAYERS fine sizes.
+    `wall_volumes` ((volume tags, size), ...): thin walls meshed at their own size throughout."""
     boxes, size, margin = [], h_fine, 0.0
+    for tags, wall_size in wall_volumes:
+        wall = field.add("Constant")
+        field.setNumbers(wall, "VolumesList", tags)
+        field.setNumber(wall, "VIn", wall_size)
+        field.setNumber(wall, "VOut", h_far)
+        field.setNumber(wall, "IncludeBoundary", 1)
+        boxes.append(wall)
     if rims:
         distance = field.add("Distance")
         field.setNumbers(distance, "CurvesList", list(rims))

@@ -40,6 +40,12 @@ class Inclusion(ABC):
     def volume_m3(self, box: Box) -> float:
         """The inclusion's volume as written, inside the box; overlaps with others are not subtracted."""
 
+    @property
+    def wall_thickness_m(self) -> float | None:
+        """A thin wall's thickness (the mesher sizes its elements by it), None for a solid inclusion. The
+        wall is the part of the first of `mesher_volumes` outside the others."""
+        return None
+
     def outlines(self, box: Box, near_m: np.ndarray) -> list[np.ndarray]:
         """Undeformed outlines for markers, near a point (the probe): LINE_LIST point pairs (2K x 3), one
         array per outline (index 0: the outer surface). Empty: nothing worth drawing."""
@@ -139,6 +145,10 @@ class HollowCylinder(Cylinder):
     @property
     def radii_m(self) -> tuple[float, ...]:
         return (self.outer_radius_m, self.inner_radius_m)
+
+    @property
+    def wall_thickness_m(self) -> float:
+        return self.outer_radius_m - self.inner_radius_m
 
     def _row(self, label_of):
         return _row(_HOLLOW_CYLINDER, label_of(self.tissue), self.center_m, self.axis, self.length_m / 2,

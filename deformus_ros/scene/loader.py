@@ -225,9 +225,13 @@ def scene_from_dict(raw: dict, source: str = "<dict>") -> Scene:
             raise SceneError(f"{source}: mesh.{retired}: no longer a setting; contact is solved wherever the "
                              "probe touches the top surface and the whole top is refined: remove the key")
     stiffest_nu = max((m.poisson_ratio for m in materials if not m.void), default=0.0)
-    mesh = MeshSettings(
-        me.get("level", "str", "default", lambda v: v in MESH_LEVELS, f"one of {MESH_LEVELS}"),
-        me.get("element_order", "int", 2 if stiffest_nu >= 0.49 else 1, lambda v: v in (1, 2), "1 or 2"))
+    level = me.get("level", "str", "default", lambda v: v in MESH_LEVELS, f"one of {MESH_LEVELS}")
+    order = me.get("element_order", "int", 2 if stiffest_nu >= 0.49 else 1, lambda v: v in (1, 2), "1 or 2")
+    # Linear tetrahedra need two across a thin wall to bend it (one gives a lumen squeezed 20 % too little);
+    # one quadratic element bends it as well as finer ones do, and the coarse level trades accuracy for speed.
+    across = 2 if order == 1 and level != "coarse" else 0
+    mesh = MeshSettings(level, order, me.get("elements_across_wall", "int", across, lambda v: 0 <= v <= 8,
+                                             "an integer in [0, 8] (0: the level's sizes only)"))
     me.done()
     if mesh.element_order == 1 and stiffest_nu >= 0.49:
         raise SceneError(f"{source}: mesh.element_order: got 1 with Poisson ratio {stiffest_nu}, expected 2: "
