@@ -124,8 +124,15 @@ def default_simulator(scene_path):
     return Simulator(load_scene(scene_path), "preview")
 
 
+@pytest.fixture(scope="module")
+def one_across_simulator(scene_path):
+    """The default level with one element across the vessel wall (the default mesh before the wall had two),
+    where the long elevation slide below still loses its drag."""
+    return Simulator(load_scene(scene_path, ["mesh.elements_across_wall=0"]), "preview")
+
+
 def _slide_along_elevation(simulator, stop_mm, flags=None):
-    """Untilted at 2 mm, 0.5 mm steps along y on the default mesh: (lateral force, stuck nodes) per frame;
+    """Untilted at 2 mm, 0.5 mm steps along y: (lateral force, stuck nodes) per frame;
     each frame's friction_incomplete flag is appended to `flags`."""
     simulator.forget_contact()
     forces, stuck = [], []
@@ -149,20 +156,25 @@ def test_a_slide_along_the_elevation_converges_through_full_slip_and_keeps_its_d
     assert forces[-1] > 0.8 * forces[-2], forces
 
 
-@pytest.mark.xfail(strict=True, reason="open (issue 11): in a long slide along the elevation, in full slip, rows "
-                   "of the flat face cycle between pulling and penetrating; once released and back they are "
-                   "carried without friction (as grazing rim nodes are) and the drag collapses")
-def test_the_drag_along_the_elevation_holds_in_a_long_slide(default_simulator):
-    forces, stuck = _slide_along_elevation(default_simulator, 6.0)
+@pytest.mark.parametrize("simulator", [
+    "default_simulator",
+    # On this mesh it still collapses: the default mesh's holding is not a fix of the cause, which stays open.
+    pytest.param("one_across_simulator", marks=pytest.mark.xfail(
+        strict=True, reason="open (issue 11): in a long slide along the elevation, in full slip, rows of the "
+        "flat face cycle between pulling and penetrating; once released and back they are carried without "
+        "friction (as grazing rim nodes are) and the drag collapses"))])
+def test_the_drag_along_the_elevation_holds_in_a_long_slide(simulator, request):
+    forces, stuck = _slide_along_elevation(request.getfixturevalue(simulator), 6.0)
     first = np.flatnonzero(stuck == 0)[0]
     assert np.all(forces[first:] > 0.5 * forces[first]), (forces, stuck)
 
 
-def test_a_frame_whose_drag_collapses_is_flagged(default_simulator):
+def test_a_frame_whose_drag_collapses_is_flagged(one_across_simulator):
     """Until the collapse above is fixed it must not pass silently: every frame whose drag falls below half
-    of the previous frame's, in a long slide along the elevation, says its friction is incomplete."""
+    of the previous frame's, in a long slide along the elevation, says its friction is incomplete. It is
+    run where the collapse still happens (on the default mesh the drag now holds)."""
     flags = []
-    forces, _ = _slide_along_elevation(default_simulator, 8.0, flags)
+    forces, _ = _slide_along_elevation(one_across_simulator, 8.0, flags)
     collapsed = np.flatnonzero(forces[1:] < 0.5 * forces[:-1]) + 1
     assert len(collapsed), forces  # the case this test is about still happens
     assert all(flags[i] for i in collapsed), (forces, flags)
