@@ -8,10 +8,10 @@ elevation aperture (height, focus) enters through the multi-Gaussian beam model.
 Differences from pymust in how it is evaluated, none in the physics: the one-way element responses are
 computed once per frame and shared by all transmits (two complex matrix products per frequency); the
 frequency step comes from the shortest period whose time-aliases miss every sample the beamformer reads
-(about half SIMUS's whole-trace step); frequencies are kept where the two-way spectrum (for I/Q, times the
-demodulation filter's gain) is above -100 dB (SIMUS: the one-way one); the elevation factor, which varies
-fast with frequency in the elevation near field, is evaluated every 1 MHz and interpolated linearly (SIMUS
-holds it constant over blocks of 20 of its bins; the interpolated form is closer to the continuous result); I/Q is synthesised from the spectra with rf2iq's
+(about half SIMUS's whole-trace step); frequencies are kept where the two-way spectrum is above -100 dB
+(SIMUS: the one-way one); the elevation factor, which varies fast with frequency in the elevation near field,
+is evaluated every 1 MHz and interpolated linearly (SIMUS holds it constant over blocks of 20 of its bins; the
+interpolated form is closer to the continuous result); I/Q is synthesised from the spectra with rf2iq's
 filter gain, on the time window the image reads only. pymust treats an all-zero y as 2-D; here
 elevation=True always means 3-D. Per-transmit RF correlation to pymust simus ~0.999.
 """
@@ -43,20 +43,17 @@ def _geometry(xd: Transducer, pos: np.ndarray, elevation: bool):
 
 
 def reference_spectra(xd: Transducer, pos: np.ndarray, rc: np.ndarray, angles, period_s: float,
-                      elevation: bool, coupled: np.ndarray, baseband: bool, block: int = 512):
+                      elevation: bool, coupled: np.ndarray, block: int = 512):
     """SIMUS received spectra S[k, e, a] at f_k = k df (df = fs / n_fft, the FFT length covering
-    `period_s`), for the frequencies that reach the signal: the RF's, or with `baseband` the I/Q's after
-    the demodulation filter. coupled (E,): 1 for an element coupled to the tissue, 0 for one that neither
-    transmits nor receives. Returns (k_first, S, n_fft); S includes SIMUS's integration factor (df, times
-    the element width in 2-D)."""
+    `period_s`), for the frequencies SIMUS keeps. coupled (E,): 1 for an element coupled to the tissue, 0
+    for one that neither transmits nor receives. Returns (k_first, S, n_fft); S includes SIMUS's
+    integration factor (df, times the element width in 2-D)."""
     n_fft = scipy.fft.next_fast_len(int(math.ceil(period_s * xd.fs)))
     df = xd.fs / n_fft
     f_all = np.arange(int(2 * xd.fc / df) + 1) * df
     # SIMUS thresholds the one-way spectrum; what reaches the RF is the two-way one, so thresholding that
     # drops only components below -100 dB of the RF (and 15 % of the frequencies)
     gain = np.abs(xd.pulse_spectrum(f_all) * xd.probe_spectrum(f_all) ** 2)
-    if baseband:  # the demodulation filter removes the band's skirts from the I/Q: 10 % fewer frequencies
-        gain = gain * xd.demodulation_gain(f_all)
     keep = np.nonzero(20 * np.log10(1e-200 + gain / gain.max()) > SPECTRUM_THRESHOLD_DB)[0]
     k_first, n_freq = int(keep[0]), int(keep[-1] - keep[0] + 1)
     f = f_all[k_first: k_first + n_freq]
@@ -150,7 +147,7 @@ def reference_signals(xd: Transducer, pos, rc, angles, elevation: bool, coupled,
     n_el = len(xd.element_x)
     t_last = t_first + n_samples / xd.fs
     period = alias_free_period(xd, pos, angles, np.full(n_el, t_first), np.full(n_el, t_last))
-    k_first, spectra, n_fft = reference_spectra(xd, pos, rc, angles, period, elevation, coupled, baseband)
+    k_first, spectra, n_fft = reference_spectra(xd, pos, rc, angles, period, elevation, coupled)
     return spectra_to_time(xd, k_first, spectra, n_fft, t_first, n_samples, baseband)
 
 
@@ -160,5 +157,5 @@ def reference_iq(xd: Transducer, pos, rc, angles, grid: Grid, elevation: bool, c
     if len(pos) == 0:
         return np.zeros((n_el, n_ang, grid.n_samples), np.complex64)
     period = alias_free_period(xd, pos, angles, grid.read_first, grid.read_last)
-    k_first, spectra, n_fft = reference_spectra(xd, pos, rc, angles, period, elevation, coupled, baseband=True)
+    k_first, spectra, n_fft = reference_spectra(xd, pos, rc, angles, period, elevation, coupled)
     return spectra_to_time(xd, k_first, spectra, n_fft, grid.t_first, grid.n_samples, baseband=True)

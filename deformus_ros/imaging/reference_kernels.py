@@ -7,7 +7,6 @@ import cmath
 import math
 
 import numba
-import numpy as np
 
 from .transducer_kernels import elevation_factor, sub_element_geometry
 
@@ -57,18 +56,15 @@ def advance_element_spectra(state, step, gain_lo, gain_hi, frac, out):
     g = gain_lo + frac[k] (gain_hi - gain_lo) (the elevation factor, linear between its update frequencies),
     then state *= step (advanced in place, so that the next block continues from it)."""
     n_scat, n_sub, n_el = state.shape
-    total = np.empty(n_el, np.complex64)
-    # scatterers outermost: one scatterer's state stays in L1 over all frequencies of the block (frequencies
-    # outermost streamed the whole state through memory at every frequency, 30 % slower)
-    for i in range(n_scat):
-        for k in range(frac.shape[0]):
+    for k in range(frac.shape[0]):
+        t = frac[k]
+        for i in range(n_scat):
             for e in range(n_el):
-                total[e] = 0
+                out[k, i, e] = 0
             for m in range(n_sub):
-                # elements innermost: independent complex multiplies
+                # elements innermost: independent complex multiplies the compiler vectorises
                 for e in range(n_el):
-                    total[e] += state[i, m, e]
+                    out[k, i, e] += state[i, m, e]
                     state[i, m, e] *= step[i, m, e]
-            t = frac[k]
             for e in range(n_el):
-                out[k, i, e] = total[e] * (gain_lo[i, e] + t * (gain_hi[i, e] - gain_lo[i, e]))
+                out[k, i, e] *= gain_lo[i, e] + t * (gain_hi[i, e] - gain_lo[i, e])
