@@ -70,13 +70,18 @@ class TetMesh:
 def mesh_key(scene: Scene, embed_circles_m: tuple = (), refine_half_extent_m: tuple | None = None) -> str:
     # the mesh settings as resolved (defaults included), not only as written
     base = scene.section_hash("phantom", "inclusions", "materials", "probe") + f"-{scene.mesh.level}"
-    if scene.mesh.elements_across_wall and any(inc.wall_thickness_m for inc in scene.inclusions):
+    if any(_sized_wall(scene, inc) for inc in scene.inclusions):
         base += f"-w{scene.mesh.elements_across_wall}"
     if not embed_circles_m and refine_half_extent_m is None:
         return f"v{MESH_FORMAT_VERSION}-{base}"
     extra = json.dumps([[list(map(float, c)) for c in embed_circles_m],
                         None if refine_half_extent_m is None else list(map(float, refine_half_extent_m))])
     return f"v{MESH_FORMAT_VERSION}-{base}-{hashlib.sha256(extra.encode()).hexdigest()[:8]}"
+
+
+def _sized_wall(scene: Scene, inclusion) -> bool:
+    """Whether the mesher gives this inclusion's wall its own element size."""
+    return bool(inclusion.wall_thickness_m and scene.mesh.elements_across_wall)
 
 
 def build_mesh(scene: Scene, *, embed_circles_m: tuple[tuple[float, float, float], ...] = (),
@@ -135,7 +140,7 @@ def _generate(scene: Scene, embed_circles_m, refine_half_extent_m, key: str) -> 
         tools, walls = [], []  # walls: (index of the wall's volume in tools, how many volumes, size)
         for inc in [] if on_skin else scene.inclusions:
             volumes = inc.mesher_volumes(occ, box)
-            if inc.wall_thickness_m and scene.mesh.elements_across_wall:
+            if _sized_wall(scene, inc):
                 walls.append((len(tools), len(volumes),
                               min(h_fine, inc.wall_thickness_m / scene.mesh.elements_across_wall)))
             tools += [(3, t) for t in volumes]

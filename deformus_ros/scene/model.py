@@ -172,10 +172,10 @@ class Scatterers:
 class MeshSettings:
     level: str  # coarse | default | fine
     element_order: int  # 1 or 2; 2 for near-incompressible tissue
-    # Elements across a thin wall (a vessel's), 0: the level's sizes only. The loader's default is 2 for
-    # linear tetrahedra at the default and fine levels (with one they bend too stiffly, and the lumen's
-    # squeeze is what the image shows), 0 for quadratic ones and the coarse level.
-    elements_across_wall: int = 0
+    # Elements across a thin wall (a vessel's), 0: the level's sizes only. No default here: the loader's
+    # depends on the order and level (2 for linear tetrahedra at the default and fine levels, which bend too
+    # stiffly with one; 0 for quadratic ones and the coarse level).
+    elements_across_wall: int
 
 
 @dataclass(frozen=True)
