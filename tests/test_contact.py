@@ -179,9 +179,14 @@ def test_too_deep_is_a_clear_error(soft):
     with pytest.raises(contact.ContactError, match="exceeds the limit"):
         solve(scene, mechanics, tilted_pose_mm((0, 0, -20)))
     # within the depth limit, but a 30 degree probe end pressed in that far folds the elements under it
-    bp, result = solve(scene, mechanics, tilted_pose_mm((0, 0, -3), 30))
-    assert result.converged and np.all(np.isfinite(result.surface_displacement_m))
-    assert any("inverts elements" in p for p in result.problems)
+    pose = tilted_pose_mm((0, 0, -3), 30)
+    bp, frictionless = solve(scene, mechanics, pose, friction=None)
+    assert frictionless.converged and np.all(np.isfinite(frictionless.surface_displacement_m))
+    assert any("inverts elements" in p for p in frictionless.problems)
+    # With friction on elements turned inside out (det F about -2) the stick-slip iterations need not settle:
+    # the frame is refused all the same, naming the inversion beside the iterations.
+    bp, result = solve(scene, mechanics, pose)
+    assert np.all(np.isfinite(result.surface_displacement_m)) and result.min_det_f < 0
     with pytest.raises(contact.ContactError, match="inverts elements"):
         result.require_sound()
 

@@ -162,7 +162,8 @@ def test_a_slide_along_the_elevation_converges_through_full_slip_and_keeps_its_d
     pytest.param("one_across_simulator", marks=pytest.mark.xfail(
         strict=True, reason="open (issue 11): in a long slide along the elevation, in full slip, rows of the "
         "flat face cycle between pulling and penetrating; once released and back they are carried without "
-        "friction (as grazing rim nodes are) and the drag collapses"))])
+        "friction (as grazing rim nodes are) and the drag collapses. Waiting for the slip to settle before "
+        "releasing (SLIP_SETTLING_TOLERANCE) stopped it on the default mesh, not on this one"))])
 def test_the_drag_along_the_elevation_holds_in_a_long_slide(simulator, request):
     forces, stuck = _slide_along_elevation(request.getfixturevalue(simulator), 6.0)
     first = np.flatnonzero(stuck == 0)[0]

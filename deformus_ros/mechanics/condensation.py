@@ -36,7 +36,7 @@ TILE_EXTENT_STEP_M = 5e-3
 # laterally) sits mid-step of the extension ladder, so hand tremor does not flip a sweep between tile sizes.
 TILE_MARGIN_M = 4.5e-3
 MAX_TILES_IN_MEMORY = 3
-TILE_FORMAT_VERSION = 2
+TILE_FORMAT_VERSION = 3
 _LOCK = threading.Lock()  # the node prepares tiles in one thread while another solves
 
 

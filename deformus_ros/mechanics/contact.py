@@ -59,6 +59,14 @@ CANDIDATE_GAP_M = 2e-3
 # A slipping node's friction direction has settled when it turns by less than this (radians) in an
 # iteration: the friction force is then right to 1e-4 of itself, far below the mesh's error of a few per cent.
 SLIP_DIRECTION_TOLERANCE = 1e-4
+# Contact nodes are released for pulling only while no stick-slip state changes and every slip direction
+# turns by less than this in an iteration: before that, the known slip forces of one iteration are those of
+# the last, and the negative pressures they cause are transients, not the state (releasing them let a whole
+# slide's contact come off, its drag collapse, and the released nodes come back without friction).
+SLIP_SETTLING_TOLERANCE = 1e-2
+# ... for at most this many iterations in a stage (a pull that comes and goes can itself keep
+# the slip from settling).
+MAX_DEFERRED_RELEASES = 20
 # A slipping node's direction moves this share of the way to its trial direction in an iteration, halved
 # (down to the least) each time the move reverses and grown back by half while it does not (_return_mapping).
 INITIAL_SLIP_RELAXATION = 0.5
@@ -344,6 +352,7 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
     active, rows = None, None
     no_slip = np.zeros((0, 3))  # the frictionless stage has no slip directions to keep tangential
     limit = MAX_ACTIVE_SET_ITERATIONS if friction is None else MAX_FRICTION_ITERATIONS
+    slip_settled, deferred = True, 0
     for iteration in range(1, limit + 1):
         if active is None or not np.array_equal(active, np.flatnonzero(s.active)):
             active = np.flatnonzero(s.active)
@@ -361,10 +370,17 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
         changed = False
         force_scale = max(float(np.abs(s.normal_force).max()), 1e-300)
         pulling = s.active & (s.normal_force < -1e-10 * force_scale)
-        if friction is not None and iteration == 1:
-            # The first friction solve holds every contact node at its anchor, which may be far: its forces
-            # are a predictor, not a state, and a node they pull off need not be released.
-            pulling[:] = False
+        kept = pulling & ~s.released & ~s.grazing
+        if (friction is not None and (iteration == 1 or not slip_settled) and kept.any()
+                and deferred < MAX_DEFERRED_RELEASES):
+            # The first friction solve holds every contact node at its anchor, which may be far, and until
+            # the slip has settled (SLIP_SETTLING_TOLERANCE) each solve's slip forces are the last one's: the
+            # pulls they cause are transients, not the state, and a node they pull off need not be released
+            # (for a while: slip that does not settle may be kept from settling by the pull itself). A node
+            # released once in this stage is released again at once: it is cycling, not settling.
+            pulling &= ~kept
+            changed = True
+            deferred += 1
         if pulling.any():
             s.active &= ~pulling
             s.stick &= ~pulling
@@ -378,8 +394,10 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
                             s.normal, s.required, no_slip if friction is None else s.slip_direction,
                             friction is not None):
             changed = True
-        if friction is not None and _return_mapping(tile, s, friction, deformed, pulling):
-            changed = True
+        if friction is not None:
+            mapped, unsettled = _return_mapping(tile, s, friction, deformed, pulling)
+            changed |= mapped
+            slip_settled = not unsettled
         if not changed:
             return iteration, True
     return limit, False
@@ -428,9 +446,10 @@ def _hold_on_surface(x, deformed, distance, normal, pulling, active, released, g
 
 
 def _return_mapping(tile: ContactTile, s: _ActiveSet, friction: Friction, deformed: np.ndarray,
-                    pulling: np.ndarray) -> bool:
-    """Stick-slip update of one iteration (return mapping on the augmented tangential force); True when a
-    node changed state or a slip direction turned.
+                    pulling: np.ndarray) -> tuple[bool, bool]:
+    """Stick-slip update of one iteration (return mapping on the augmented tangential force): whether a
+    node changed state or a slip direction turned (by more than SLIP_DIRECTION_TOLERANCE), and whether that
+    change was still large (a state change, or a turn beyond SLIP_SETTLING_TOLERANCE).
 
     Each contact node's trial force xi = t + k a combines its tangential force t with how far its anchor is
     (a, tangential, from the node to the anchor), k the node's own tangential stiffness. Within the friction
@@ -463,7 +482,7 @@ def _return_mapping_kernel(adhesion_n, alpha, tangential_stiffness, deformed, pu
     slips = np.zeros(n, np.bool_)
     direction = np.zeros((n, 3))
     trial = np.empty(3)
-    changed = False
+    changed = unsettled = False
     for i in range(n):
         limit = adhesion_n[i] + alpha * max(normal_force[i], 0.0)
         frictional = active[i] and not grazing[i] and not pulling[i]
@@ -488,15 +507,17 @@ def _return_mapping_kernel(adhesion_n, alpha, tangential_stiffness, deformed, pu
                                + (direction[i, 2] - slip_direction[i, 2]) ** 2)
             if turned > SLIP_DIRECTION_TOLERANCE or abs(limit - slip_force[i]) > SLIP_DIRECTION_TOLERANCE * limit:
                 changed = True
+            if turned > SLIP_SETTLING_TOLERANCE or abs(limit - slip_force[i]) > SLIP_SETTLING_TOLERANCE * limit:
+                unsettled = True
         if frictional and sticks[i] != stick[i]:
-            changed = True
+            changed = unsettled = True
             if sticks[i]:
                 switches[i] += 1
         if frictional and switches[i] > MAX_STICK_SLIP_SWITCHES:
             grazing[i] = True
         slip_force[i] = limit
     if not changed:
-        return False
+        return False, False
     for i in range(n):
         continuing = slips[i] and not stick[i]
         turn = np.zeros(3)
@@ -522,7 +543,7 @@ def _return_mapping_kernel(adhesion_n, alpha, tangential_stiffness, deformed, pu
                     slip_direction[i, a] = moved[a] / length if length > 0 else 0.0
         if frictional_nodes[i]:
             stick[i] = sticks[i]
-    return True
+    return True, unsettled
 
 
 def _tangential(vectors: np.ndarray, normals: np.ndarray) -> np.ndarray:
