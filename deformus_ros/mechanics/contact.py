@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+import scipy.linalg
 
 from ..backprojection import BackProjection, lower_surface, probe_surface_projection
 from ..pose import Pose
@@ -361,10 +362,11 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
             # keep it); C is symmetric, and gathering its rows is contiguous, its columns are not.
             rows = tile.compliance[dofs]
             block = np.ascontiguousarray(rows[:, dofs]).reshape(len(active), 3, len(active), 3)
+            system = {}
         s.normal_force[:] = 0.0
         s.forces[:] = 0.0
         if len(active):
-            _solve_linear(block, x, s, active, friction)
+            _solve_linear(block, x, s, active, friction, system)
         s.displacement = (s.forces[active].ravel() @ rows).reshape(n_points, 3)
 
         changed = False
@@ -551,13 +553,16 @@ def _tangential(vectors: np.ndarray, normals: np.ndarray) -> np.ndarray:
 
 
 def _solve_linear(block: np.ndarray, x: np.ndarray, s: _ActiveSet, active: np.ndarray,
-                  friction: Friction | None) -> None:
+                  friction: Friction | None, system: dict) -> None:
     """One linear solve for fixed contact and stick sets (symmetric positive definite).
 
     A sticking node is held wholly: normally on the probe's tangent plane, tangentially at its anchor, by a
     force of three unknown components. Every other contact node is held only normally, by lambda along nu,
     plus, while it slips, its friction force along its slip direction (known in this solve). `block` is the
-    compliance among the contact nodes, (A, 3, A, 3)."""
+    compliance among the contact nodes, (A, 3, A, 3). `system` keeps the factorised matrix between calls
+    with the same `block` (the caller empties it when that changes): while the stick set and the constraint
+    normals stay as well, as through most friction iterations, only the slip forces and so the right-hand
+    side change."""
     normal = s.normal[active]
     stuck = s.stick[active]
     required = s.required[active]
@@ -570,39 +575,37 @@ def _solve_linear(block: np.ndarray, x: np.ndarray, s: _ActiveSet, active: np.nd
     if friction is not None:
         slipping = ~stuck & ~s.grazing[active]
         friction_force[slipping] = s.slip_force[active[slipping], None] * s.slip_direction[active[slipping]]
-    forces, normal_force = _held_and_normal_forces(block, normal, stuck, required,
-                                                   held_displacement, friction_force)
+    if not (system and np.array_equal(system["stuck"], stuck) and np.array_equal(system["normal"], normal)):
+        factor = scipy.linalg.cho_factor(_constraint_matrix(block, normal, stuck), check_finite=False)
+        system.update(stuck=stuck, normal=normal, factor=factor)
+    rhs = _constraint_rhs(block, normal, stuck, required, held_displacement, friction_force)
+    solution = scipy.linalg.cho_solve(system["factor"], rhs, check_finite=False)
+    forces, normal_force = _held_and_normal_forces(solution, normal, stuck, friction_force)
     s.forces[active] = forces
     s.normal_force[active] = normal_force
 
 
 @numba.njit(cache=True)
-def _held_and_normal_forces(block, normal, stuck, required, held_displacement, friction_force):
-    """The system of `_solve_linear`: unknowns are the 3 force components of each sticking node and the
-    normal force lambda of each other node; its rows hold a sticking node at `held_displacement` and the
-    others at `required` along their normal, the known friction forces' displacement moved to the right."""
-    n_nodes = stuck.shape[0]
-    offset = np.empty(n_nodes, np.int64)
+def _unknown_offsets(stuck):
+    """Where each node's unknowns start (3 for a sticking node, 1 for another), and how many there are."""
+    offset = np.empty(stuck.shape[0], np.int64)
     size = 0
-    for i in range(n_nodes):
+    for i in range(stuck.shape[0]):
         offset[i] = size
         size += 3 if stuck[i] else 1
+    return offset, size
+
+
+@numba.njit(cache=True)
+def _constraint_matrix(block, normal, stuck):
+    """The matrix of `_solve_linear`: unknowns are the 3 force components of each sticking node and the
+    normal force lambda of each other node; its rows hold a sticking node's displacement and the others'
+    displacement along their normal."""
+    n_nodes = stuck.shape[0]
+    offset, size = _unknown_offsets(stuck)
     matrix = np.zeros((size, size))
-    rhs = np.zeros(size)
-    from_friction = np.zeros(3)
     for i in range(n_nodes):
-        from_friction[:] = 0.0
-        for j in range(n_nodes):
-            for a in range(3):
-                for b in range(3):
-                    from_friction[a] += block[i, a, j, b] * friction_force[j, b]
         oi = offset[i]
-        if stuck[i]:
-            for a in range(3):
-                rhs[oi + a] = held_displacement[i, a] - from_friction[a]
-        else:
-            rhs[oi] = required[i] - (normal[i, 0] * from_friction[0] + normal[i, 1] * from_friction[1]
-                                     + normal[i, 2] * from_friction[2])
         for j in range(n_nodes):
             oj = offset[j]
             if stuck[i] and stuck[j]:
@@ -623,7 +626,38 @@ def _held_and_normal_forces(block, normal, stuck, required, held_displacement, f
                     for b in range(3):
                         value += normal[i, a] * block[i, a, j, b] * normal[j, b]
                 matrix[oi, oj] = value
-    solution = np.linalg.solve(matrix, rhs)
+    return matrix
+
+
+@numba.njit(cache=True)
+def _constraint_rhs(block, normal, stuck, required, held_displacement, friction_force):
+    """Its right-hand side: a sticking node at `held_displacement`, the others at `required` along their
+    normal, the known friction forces' displacement moved over."""
+    n_nodes = stuck.shape[0]
+    offset, size = _unknown_offsets(stuck)
+    rhs = np.zeros(size)
+    from_friction = np.zeros(3)
+    for i in range(n_nodes):
+        from_friction[:] = 0.0
+        for j in range(n_nodes):
+            for a in range(3):
+                for b in range(3):
+                    from_friction[a] += block[i, a, j, b] * friction_force[j, b]
+        oi = offset[i]
+        if stuck[i]:
+            for a in range(3):
+                rhs[oi + a] = held_displacement[i, a] - from_friction[a]
+        else:
+            rhs[oi] = required[i] - (normal[i, 0] * from_friction[0] + normal[i, 1] * from_friction[1]
+                                     + normal[i, 2] * from_friction[2])
+    return rhs
+
+
+@numba.njit(cache=True)
+def _held_and_normal_forces(solution, normal, stuck, friction_force):
+    """Each contact node's force (A, 3) and normal force lambda (A,) from the solution of that system."""
+    n_nodes = stuck.shape[0]
+    offset, _ = _unknown_offsets(stuck)
     forces = np.empty((n_nodes, 3))
     normal_force = np.empty(n_nodes)
     for i in range(n_nodes):
