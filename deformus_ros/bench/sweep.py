@@ -73,7 +73,8 @@ def sweep_rows(quick: bool):
     jumps = np.abs(np.diff(forces)) / np.array(forces[:-1])
     clearance = scene.box.upper_m[1] - np.abs(slide_mm) * 1e-3 - scene.probe.face_width_m / 2
     inner = (clearance[:-1] >= EDGE_CLEARANCE_M - 1e-9) & (clearance[1:] >= EDGE_CLEARANCE_M - 1e-9)
-    inner_jumps = jumps[inner] if inner.any() else np.zeros(1)
+    # a slide with no step that far from the sides has no number to put beside the target: not 0 %
+    inner_jumps = jumps[inner] if inner.any() else np.full(1, np.nan)
     flagged = sum(f.friction_incomplete for f, _ in frames)
     stage_ms = {name: statistics.median(1e3 * f.stage_seconds.get(name, 0.0) for f, _ in frames)
                 for name in ("contact", "friction", "displacement_field", "scatterers_deformed", "imaging")}
