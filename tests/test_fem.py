@@ -202,7 +202,8 @@ def test_precompute_is_cached_and_frames_are_deterministic(coarse_phantom, scene
 
 def test_tiles_do_not_show_in_the_solution(coarse_phantom):
     """Condensation onto any tile that covers the contact is exact: two different tiles give the same
-    solution to round-off, so a probe moving from one tile to the next sees no boundary."""
+    solution to round-off, so a probe moving from one tile to the next sees no boundary; and so does a solve
+    that follows only the tile's points near the probe."""
     scene, mechanics = coarse_phantom
     pose = tilted_pose_mm((3, 4, -2), 12)
     bp = back_project(scene.probe, scene.box, pose)
@@ -212,8 +213,10 @@ def test_tiles_do_not_show_in_the_solution(coarse_phantom):
     wider, _ = condensation.contact_tile(mechanics, lower, upper)
     assert wider.index != result.tile.index and len(wider.points) > len(result.tile.points)
     timings = {}
-    other, _ = contact._solve_on_tile(mechanics, wider, contact.ProbeIndenter(scene.probe, pose),
-                                      bp.rigid_displacement, bp.indentation_m, scene.friction, None, timings)
+    # ... and on all of its points, where the frame's own solve followed only those near the probe
+    other, _, _ = contact._solve_on_tile(mechanics, wider, contact.ProbeIndenter(scene.probe, pose),
+                                         bp.rigid_displacement, bp.indentation_m, scene.friction, None, timings,
+                                         True)
     assert other.converged and result.converged
     scale = np.abs(result.point_displacement_m).max()
     assert np.abs(other.point_displacement_m - result.point_displacement_m).max() < 1e-9 * scale

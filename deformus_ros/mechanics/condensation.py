@@ -21,7 +21,7 @@ import tempfile
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -93,6 +93,20 @@ def contact_tile(mechanics: Mechanics, lower_m, upper_m) -> tuple[ContactTile, b
         while len(tiles) > MAX_TILES_IN_MEMORY:
             tiles.popitem(last=False)
         return tile, True
+
+
+def restricted_tile(tile: ContactTile, keep: np.ndarray) -> ContactTile:
+    """The tile's points where `keep` (B,) holds, with their compliance: exact for loads on those points
+    alone (a Schur complement restricted to some of its points is the Schur complement onto them). Its
+    `outside` counts the points left out as outside."""
+    if keep.all():
+        return tile
+    dofs = (3 * np.flatnonzero(keep)[:, None] + np.arange(3)).ravel()
+    outside = tile.outside.copy()
+    outside[np.flatnonzero(~tile.outside)[~keep]] = True
+    return replace(tile, points=tile.points[keep], points_m=tile.points_m[keep], outside=outside,
+                   compliance=tile.compliance[np.ix_(dofs, dofs)], nodal_area_m2=tile.nodal_area_m2[keep],
+                   load_area_m2=tile.load_area_m2[keep])
 
 
 def _load_or_build(mechanics: Mechanics, index) -> ContactTile:

@@ -38,7 +38,7 @@ from ..backprojection import BackProjection, lower_surface, probe_surface_projec
 from ..pose import Pose
 from ..scene import Friction, Probe
 from .assembly import Mechanics
-from .condensation import TILE_MARGIN_M, ContactTile, contact_tile
+from .condensation import TILE_MARGIN_M, ContactTile, contact_tile, restricted_tile
 from .fields import deformation_gradient_det
 from .friction import ContactHistory, history_after, history_for, stick_targets
 
@@ -243,79 +243,118 @@ def solve_indenter(mechanics: Mechanics, indenter, rigid_displacement, indentati
     if region is None:  # touching between nodes: nothing of the mesh is in reach
         return _no_contact(True, float(indentation_m))
     lower, upper = region
+    whole_tile = False
     for _ in range(MAX_TILE_ATTEMPTS):
         start = time.perf_counter()
         tile, prepared = contact_tile(mechanics, lower, upper)
         if prepared:
             timings["contact_prepare"] = timings.get("contact_prepare", 0.0) + time.perf_counter() - start
-        result, top_gap = _solve_on_tile(mechanics, tile, indenter, rigid_displacement, indentation_m, friction,
-                                         history, timings)
-        penetrating = tile.outside & (top_gap < -PENETRATION_TOLERANCE_M)
+        result, top_gap, unsolved = _solve_on_tile(mechanics, tile, indenter, rigid_displacement, indentation_m,
+                                                   friction, history, timings, whole_tile)
+        penetrating = unsolved & (top_gap < -PENETRATION_TOLERANCE_M)
         if not penetrating.any():
             return result
-        # The tile was too small for this contact: cover the nodes that went through too.
-        lower = np.minimum(lower, top[penetrating, :2].min(axis=0) - TILE_MARGIN_M)
-        upper = np.maximum(upper, top[penetrating, :2].max(axis=0) + TILE_MARGIN_M)
+        # Nodes left out of the solve went through: solve on every point of the tile, and where the tile
+        # itself was too small for this contact, on one that covers those nodes too.
+        whole_tile = True
+        beyond = penetrating & tile.outside
+        if beyond.any():
+            lower = np.minimum(lower, top[beyond, :2].min(axis=0) - TILE_MARGIN_M)
+            upper = np.maximum(upper, top[beyond, :2].max(axis=0) + TILE_MARGIN_M)
     return result  # still penetrating: its max_penetration_m says so, and require_sound refuses it
 
 
-def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, rigid_displacement, indentation_m,
-                   friction, history, timings) -> tuple[ContactResult, np.ndarray]:
-    """The solve on one tile, and the signed distance of every deformed top-surface point to the probe."""
-    start = time.perf_counter()
+def _near_probe(indenter, tile: ContactTile, history: ContactHistory | None) -> np.ndarray:
+    """(B,) the tile points the active-set iterations follow: those within CANDIDATE_GAP_M of the probe,
+    along the beam or in any direction, undeformed or where the last frame of a sequence left them, and the
+    last frame's contact nodes. The tile is sized for every pose in its area; a frame's contact can reach
+    a third of it, and the iterations' cost goes with the number of points they follow. Whether any other
+    point went through the probe is checked on the recovered field (`solve_indenter`)."""
     x = tile.points_m
+    near = (indenter.project(x)[0] > -CANDIDATE_GAP_M) | (indenter.signed_distance(x) < CANDIDATE_GAP_M)
+    if history is not None:
+        near |= indenter.signed_distance(x + history.displacement_for(tile.points)) < CANDIDATE_GAP_M
+        near |= history.anchors_for(tile.points)[0]
+    return near
+
+
+def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, rigid_displacement, indentation_m,
+                   friction, history, timings, whole_tile: bool) -> tuple[ContactResult, np.ndarray, np.ndarray]:
+    """The solve on one tile (on the points near the probe, or on all of them), the signed distance of every
+    deformed top-surface point to the probe, and which top-surface points the solve left out."""
+    start = time.perf_counter()
+    near = np.ones(len(tile.points), bool) if whole_tile else _near_probe(indenter, tile, history)
+    followed = restricted_tile(tile, near)
+    x = followed.points_m
     overlap, normal = indenter.project(x)
     state = _ActiveSet(required=np.where(overlap > 0, overlap, 0.0) * (normal @ indenter.beam),
                        normal=normal, active=overlap > 0, stick=np.zeros(len(x), bool),
                        grazing=np.zeros(len(x), bool), released=np.zeros(len(x), bool),
                        normal_force=np.zeros(len(x)), forces=np.zeros((len(x), 3)),
                        displacement=np.zeros((len(x), 3)))
-    iterations, converged = _iterate(tile, indenter, state, None)
-    state.released[:] = False
+    with_friction = friction is not None and not friction.frictionless
+    # A frame that continues a sequence starts its friction stage from the contact the last frame left
+    # (_contact_from_history), which replaces the frictionless stage's active set, normals and holds wholly:
+    # that stage is needed only to find a first contact.
+    continues = with_friction and history is not None and bool(history.anchors_for(followed.points)[0].any())
+    if continues:
+        iterations, converged = 0, True
+    else:
+        iterations, converged = _iterate(followed, indenter, state, None)
+    timings["contact"] = time.perf_counter() - start  # with a history, setting up the friction stage's solve
     stages = ["contact"]
-    timings["contact"] = time.perf_counter() - start
 
-    if friction is not None and not friction.frictionless and converged and state.active.any():
+    if with_friction and converged and (continues or state.active.any()):
         start = time.perf_counter()
+        state.released[:] = False
         pose = getattr(indenter, "pose", None)
-        state.targets = stick_targets(x, tile.points, pose, rigid_displacement, history)
+        state.targets = stick_targets(x, followed.points, pose, rigid_displacement, history)
         if history is not None:
-            _contact_from_history(indenter, state, x, tile.points, history)
+            _contact_from_history(indenter, state, x, followed.points, history)
         state.slip_direction = np.zeros((len(x), 3))
         state.slip_force = np.zeros(len(x))
         state.switches = np.zeros(len(x), int)
         state.relaxation = np.full(len(x), INITIAL_SLIP_RELAXATION)
         state.last_turn = np.zeros((len(x), 3))
         state.stick = state.active.copy()  # every contact node starts stuck; return mapping lets some slip
-        more, converged = _iterate(tile, indenter, state, friction)
+        more, converged = _iterate(followed, indenter, state, friction)
         iterations += more
         stages.append("friction")
         timings["friction"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    field = mechanics.displacement_from_forces(tile.points, state.forces)
+    field = mechanics.displacement_from_forces(followed.points, state.forces)
     top = mechanics.top_points_m + field[mechanics.top_points]
     gap = indenter.signed_distance(top)
     min_det_f = float(deformation_gradient_det(mechanics, field).min()) if np.all(np.isfinite(field)) else np.nan
     timings["displacement_field"] = time.perf_counter() - start
+
+    def on_tile(values):  # a followed point's value on the whole tile (zero, False elsewhere)
+        out = np.zeros((len(tile.points),) + values.shape[1:], values.dtype)
+        out[near] = values
+        return out
+
+    active = on_tile(state.active)
     area = tile.nodal_area_m2
     # Pressure from the nodal reaction forces per unit (lumped) area; exact for P1 under a uniform pressure,
     # a nodal estimate for P2 (whose consistent vertex loads vanish).
-    pressure = np.where(state.active, state.normal_force / area, 0.0)
+    pressure = np.where(active, on_tile(state.normal_force) / area, 0.0)
     total = state.forces.sum(axis=0)
+    # the whole tile's displacement (the next frame predicts the skin around its contact from it)
+    surface_displacement = field[tile.points]
     pose = getattr(indenter, "pose", None)
     return ContactResult(
         in_contact=True, indentation_m=float(indentation_m), contact_force_n=total,
-        normal_force_n=float(total @ indenter.beam), contact_area_m2=float(area[state.active].sum()),
+        normal_force_n=float(total @ indenter.beam), contact_area_m2=float(area[active].sum()),
         max_penetration_m=float(max(0.0, -gap.min())) if np.all(np.isfinite(gap)) else np.inf,
-        min_contact_pressure_pa=float(pressure[state.active].min()) if state.active.any() else 0.0,
+        min_contact_pressure_pa=float(pressure[active].min()) if active.any() else 0.0,
         iterations=iterations, converged=converged, min_det_f=min_det_f, stages=tuple(stages),
-        stage_seconds=timings, tile=tile, nodal_forces_n=state.forces, contact_pressure_pa=pressure,
-        active=state.active.copy(), stick=state.stick & state.active, contact_normals=state.normal,
-        surface_displacement_m=state.displacement, surface_points_m=x, point_displacement_m=field,
-        history=None if pose is None else history_after(pose, tile.points, x, state.displacement,
-                                                        state.active),
-        frictionless_nodes=int(np.count_nonzero(state.grazing & state.active))), gap
+        stage_seconds=timings, tile=tile, nodal_forces_n=on_tile(state.forces), contact_pressure_pa=pressure,
+        active=active, stick=on_tile(state.stick & state.active), contact_normals=on_tile(state.normal),
+        surface_displacement_m=surface_displacement, surface_points_m=tile.points_m, point_displacement_m=field,
+        history=None if pose is None else history_after(pose, tile.points, tile.points_m, surface_displacement,
+                                                        active),
+        frictionless_nodes=int(np.count_nonzero(state.grazing & state.active))), gap, followed.outside
 
 
 def _contact_from_history(indenter, s: _ActiveSet, x: np.ndarray, points: np.ndarray,
