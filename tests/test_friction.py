@@ -6,6 +6,7 @@ from deformus_ros.backprojection import back_project
 from deformus_ros.experiments import vessel_ring
 from deformus_ros.mechanics import assembly, contact
 from deformus_ros.mechanics.fields import displacement_at
+from deformus_ros import pipeline
 from deformus_ros.pipeline import Simulator
 from deformus_ros.pose import tilted_pose_mm
 from deformus_ros.scene import Friction, load_scene
@@ -127,56 +128,54 @@ def default_simulator(scene_path):
 @pytest.fixture(scope="module")
 def one_across_simulator(scene_path):
     """The default level with one element across the vessel wall (the default mesh before the wall had two),
-    where the long elevation slide below still loses its drag."""
+    where the long elevation slide below lost its drag every few millimetres."""
     return Simulator(load_scene(scene_path, ["mesh.elements_across_wall=0"]), "preview")
 
 
-def _slide_along_elevation(simulator, stop_mm, flags=None):
-    """Untilted at 2 mm, 0.5 mm steps along y: (lateral force, stuck nodes) per frame;
-    each frame's friction_incomplete flag is appended to `flags`."""
+def _slide_along_elevation(simulator, stop_mm):
+    """Untilted at 2 mm, 0.5 mm steps along y: each frame's Deformation."""
     simulator.forget_contact()
-    forces, stuck = [], []
-    for y_mm in np.arange(0.0, stop_mm + 1e-9, 0.5):
-        deformation = simulator.deform(tilted_pose_mm((0, y_mm, -2)))  # refused: PoseError
-        forces.append(deformation.contact.contact_force_n[1])
-        stuck.append(int(deformation.contact.stick.sum()))
-        if flags is not None:
-            flags.append(deformation.friction_incomplete)
-    return np.array(forces), np.array(stuck)
+    return [simulator.deform(tilted_pose_mm((0, y_mm, -2)))  # refused: PoseError
+            for y_mm in np.arange(0.0, stop_mm + 1e-9, 0.5)]
+
+
+def _lateral_force(frames):
+    return np.array([f.contact.contact_force_n[1] for f in frames])
 
 
 def test_a_slide_along_the_elevation_converges_through_full_slip_and_keeps_its_drag(default_simulator):
-    """Along the 5 mm elevation the whole contact comes to slip within a few steps. Nothing then holds it
-    sideways but the probe's end fillets, and the slip directions' fixed point is unstable (they flipped
-    for ever between two sides before their turns were relaxed): every frame must converge. The frame after
-    full slip continues from the dragged skin, not from the undeformed skin's contact (which let it go)."""
-    forces, stuck = _slide_along_elevation(default_simulator, 3.0)
-    assert stuck[-2] == 0, stuck
+    """Along the 5 mm elevation the contact comes to slip within a few steps (all but a few low-pressure
+    rim nodes). Nothing then holds it sideways but the probe's end fillets, and the slip directions' fixed
+    point is unstable (they flipped for ever between two sides before their turns were relaxed): every frame
+    must converge. The frame after full slip continues from the dragged skin, not from the undeformed skin's
+    contact (which let it go)."""
+    frames = _slide_along_elevation(default_simulator, 3.0)
+    forces = _lateral_force(frames)
+    stuck = [int(f.contact.stick.sum()) for f in frames]
+    assert stuck[-2] <= 0.05 * frames[-2].contact.active.sum(), stuck
     assert np.all(np.diff(forces[:-1]) > 0) and forces[-2] > 0.25, forces
     assert forces[-1] > 0.8 * forces[-2], forces
 
 
-@pytest.mark.parametrize("simulator", [
-    "default_simulator",
-    # On this mesh it still collapses: the default mesh's holding is not a fix of the cause, which stays open.
-    pytest.param("one_across_simulator", marks=pytest.mark.xfail(
-        strict=True, reason="open (issue 11): in a long slide along the elevation, in full slip, rows of the "
-        "flat face cycle between pulling and penetrating; once released and back they are carried without "
-        "friction (as grazing rim nodes are) and the drag collapses. Waiting for the slip to settle before "
-        "releasing (SLIP_SETTLING_TOLERANCE) stopped it on the default mesh, not on this one"))])
+@pytest.mark.parametrize("simulator", ["default_simulator", "one_across_simulator"])
 def test_the_drag_along_the_elevation_holds_in_a_long_slide(simulator, request):
-    forces, stuck = _slide_along_elevation(request.getfixturevalue(simulator), 6.0)
-    first = np.flatnonzero(stuck == 0)[0]
-    assert np.all(forces[first:] > 0.5 * forces[first]), (forces, stuck)
+    """In full slip the drag holds its plateau (it collapsed every few millimetres while nodes entering
+    contact during a frame were anchored where the undragged skin would be, and while rows of pulling nodes
+    were released all at once)."""
+    frames = _slide_along_elevation(request.getfixturevalue(simulator), 8.0)
+    forces = _lateral_force(frames)
+    slipping = np.flatnonzero(forces >= 0.9 * forces.max())[0]
+    assert slipping <= 8, forces
+    assert np.all(forces[slipping:] > 0.5 * forces.max()), forces  # a collapse fell to a tenth
+    assert not any(f.friction_incomplete for f in frames)
 
 
-def test_a_frame_whose_drag_collapses_is_flagged(one_across_simulator):
-    """Until the collapse above is fixed it must not pass silently: every frame whose drag falls below half
-    of the previous frame's, in a long slide along the elevation, says its friction is incomplete. It is
-    run where the collapse still happens (on the default mesh the drag now holds)."""
-    flags = []
-    forces, _ = _slide_along_elevation(one_across_simulator, 8.0, flags)
-    collapsed = np.flatnonzero(forces[1:] < 0.5 * forces[:-1]) + 1
-    assert len(collapsed), forces  # the case this test is about still happens
-    assert all(flags[i] for i in collapsed), (forces, flags)
-    assert not any(flags[:4])  # the first, sticking, frames are sound
+def test_a_frame_whose_friction_is_incomplete_is_flagged(one_across_simulator, monkeypatch):
+    """A frame whose friction stage carried some of its contact nodes without friction (nodes that cycled
+    between states) says so once their share passes MAX_FRICTIONLESS_SHARE: with that share set to zero,
+    exactly the frames with any such node are flagged (this slide has a few)."""
+    monkeypatch.setattr(pipeline, "MAX_FRICTIONLESS_SHARE", 0.0)
+    frames = _slide_along_elevation(one_across_simulator, 8.0)
+    carried = [f.contact.frictionless_nodes > 0 for f in frames]
+    assert any(carried) and not all(carried), carried
+    assert [f.friction_incomplete for f in frames] == carried

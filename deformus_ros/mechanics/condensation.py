@@ -24,6 +24,7 @@ from collections import OrderedDict
 from dataclasses import dataclass, replace
 from functools import cached_property
 
+import numba
 import numpy as np
 
 from ..paths import cache_dir
@@ -101,12 +102,28 @@ def restricted_tile(tile: ContactTile, keep: np.ndarray) -> ContactTile:
     `outside` counts the points left out as outside."""
     if keep.all():
         return tile
-    dofs = (3 * np.flatnonzero(keep)[:, None] + np.arange(3)).ravel()
     outside = tile.outside.copy()
     outside[np.flatnonzero(~tile.outside)[~keep]] = True
+    compliance = compliance_among(tile.compliance, np.flatnonzero(keep)).reshape(3 * int(keep.sum()), -1)
     return replace(tile, points=tile.points[keep], points_m=tile.points_m[keep], outside=outside,
-                   compliance=tile.compliance[np.ix_(dofs, dofs)], nodal_area_m2=tile.nodal_area_m2[keep],
+                   compliance=compliance, nodal_area_m2=tile.nodal_area_m2[keep],
                    load_area_m2=tile.load_area_m2[keep])
+
+
+@numba.njit(cache=True)
+def compliance_among(compliance, rows):
+    """(R, 3, R, 3) the compliance (3B x 3B) among some of its points (`rows`, R indices into B): their
+    3 x 3 blocks, gathered (a NumPy fancy index costs three times as much)."""
+    n = rows.shape[0]
+    out = np.empty((n, 3, n, 3))
+    for i in range(n):
+        for a in range(3):
+            source = compliance[3 * rows[i] + a]
+            for j in range(n):
+                start = 3 * rows[j]
+                for b in range(3):
+                    out[i, a, j, b] = source[start + b]
+    return out
 
 
 def _load_or_build(mechanics: Mechanics, index) -> ContactTile:

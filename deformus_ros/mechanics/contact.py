@@ -32,13 +32,13 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
-import scipy.linalg
+from scipy.linalg.lapack import dpotrf as _potrf, dpotrs as _potrs
 
 from ..backprojection import BackProjection, lower_surface, probe_surface_projection
 from ..pose import Pose
 from ..scene import Friction, Probe
 from .assembly import Mechanics
-from .condensation import TILE_MARGIN_M, ContactTile, contact_tile, restricted_tile
+from .condensation import TILE_MARGIN_M, ContactTile, compliance_among, contact_tile, restricted_tile
 from .fields import deformation_gradient_det
 from .friction import ContactHistory, history_after, history_for, stick_targets
 
@@ -66,8 +66,9 @@ SLIP_DIRECTION_TOLERANCE = 1e-4
 # slide's contact come off, its drag collapse, and the released nodes come back without friction).
 SLIP_SETTLING_TOLERANCE = 1e-2
 # ... for at most this many iterations in a stage (a pull that comes and goes can itself keep
-# the slip from settling).
-MAX_DEFERRED_RELEASES = 20
+# the slip from settling). Past them, pulling nodes are released one at a time (_iterate); 5 keeps every
+# frame of the freehand sweep's drag whole at the fewest iterations (measured: 0, 5, 10, 20 deferrals).
+MAX_DEFERRED_RELEASES = 5
 # A slipping node's direction moves this share of the way to its trial direction in an iteration, halved
 # (down to the least) each time the move reverses and grown back by half while it does not (_return_mapping).
 INITIAL_SLIP_RELAXATION = 0.5
@@ -374,8 +375,7 @@ def _contact_from_history(indenter, s: _ActiveSet, x: np.ndarray, points: np.nda
     s.active = touching
     s.normal[touching] = normal[touching]
     s.required[touching] = np.einsum("ij,ij->i", on_surface[touching] - x[touching], normal[touching])
-    newly = touching & ~anchored
-    s.targets[newly] = on_surface[newly]
+    s.targets[~anchored] = on_surface[~anchored]
 
 
 def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | None) -> tuple[int, bool]:
@@ -400,7 +400,7 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
             # The compliance rows of the contact nodes, gathered once per active set (stick-slip iterations
             # keep it); C is symmetric, and gathering its rows is contiguous, its columns are not.
             rows = tile.compliance[dofs]
-            block = np.ascontiguousarray(rows[:, dofs]).reshape(len(active), 3, len(active), 3)
+            block = compliance_among(tile.compliance, active)
             system = {}
         s.normal_force[:] = 0.0
         s.forces[:] = 0.0
@@ -422,6 +422,15 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
             pulling &= ~kept
             changed = True
             deferred += 1
+        if friction is not None and np.count_nonzero(pulling) > 1:
+            # With friction, the node pulling hardest alone (as a non-negative least-squares solver
+            # releases): the friction of a row of contact nodes pulls its neighbours off with it, and
+            # releasing them all at once dropped a fifth to a third of a sweep frame's contact pressure
+            # (and its drag) to nodes that came back and were carried without friction.
+            strongest = np.flatnonzero(pulling)[np.argmin(s.normal_force[pulling])]
+            pulling[:] = False
+            pulling[strongest] = True
+            changed = True
         if pulling.any():
             s.active &= ~pulling
             s.stick &= ~pulling
@@ -587,10 +596,6 @@ def _return_mapping_kernel(adhesion_n, alpha, tangential_stiffness, deformed, pu
     return True, unsettled
 
 
-def _tangential(vectors: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    return vectors - np.einsum("ij,ij->i", vectors, normals)[:, None] * normals
-
-
 def _solve_linear(block: np.ndarray, x: np.ndarray, s: _ActiveSet, active: np.ndarray,
                   friction: Friction | None, system: dict) -> None:
     """One linear solve for fixed contact and stick sets (symmetric positive definite).
@@ -605,23 +610,47 @@ def _solve_linear(block: np.ndarray, x: np.ndarray, s: _ActiveSet, active: np.nd
     normal = s.normal[active]
     stuck = s.stick[active]
     required = s.required[active]
-    held_displacement = np.zeros((len(active), 3))
-    if stuck.any():
-        anchored = active[stuck]
-        held_displacement[stuck] = (required[stuck, None] * normal[stuck]
-                                    + _tangential(s.targets[anchored] - x[anchored], normal[stuck]))
-    friction_force = np.zeros((len(active), 3))
-    if friction is not None:
-        slipping = ~stuck & ~s.grazing[active]
-        friction_force[slipping] = s.slip_force[active[slipping], None] * s.slip_direction[active[slipping]]
+    if friction is None:
+        held_displacement = friction_force = np.zeros((len(active), 3))  # nothing sticks or slips
+    else:
+        held_displacement, friction_force = _held_and_friction(x, active, s.stick, s.required, s.normal, s.targets,
+                                                               s.grazing, s.slip_force, s.slip_direction)
     if not (system and np.array_equal(system["stuck"], stuck) and np.array_equal(system["normal"], normal)):
-        factor = scipy.linalg.cho_factor(_constraint_matrix(block, normal, stuck), check_finite=False)
+        # LAPACK directly: a frame makes 20-50 of these small factorisations, and scipy's cho_factor and
+        # cho_solve wrappers cost about as much as the work itself
+        factor, info = _potrf(_constraint_matrix(block, normal, stuck), lower=False, clean=False,
+                              overwrite_a=True)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"the contact constraint matrix is not positive definite "
+                                        f"(LAPACK potrf info {info})")
         system.update(stuck=stuck, normal=normal, factor=factor)
     rhs = _constraint_rhs(block, normal, stuck, required, held_displacement, friction_force)
-    solution = scipy.linalg.cho_solve(system["factor"], rhs, check_finite=False)
+    solution, info = _potrs(system["factor"], rhs, lower=False, overwrite_b=True)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"the contact solve failed (LAPACK potrs info {info})")
     forces, normal_force = _held_and_normal_forces(solution, normal, stuck, friction_force)
     s.forces[active] = forces
     s.normal_force[active] = normal_force
+
+
+@numba.njit(cache=True)
+def _held_and_friction(x, active, stick, required, normal, targets, grazing, slip_force, slip_direction):
+    """For the contact nodes (`active`): where a sticking node is held (on the probe's tangent plane, at its
+    anchor's tangential position), and the known friction force on a slipping one, (A, 3) each."""
+    held = np.zeros((active.shape[0], 3))
+    friction_force = np.zeros((active.shape[0], 3))
+    for k in range(active.shape[0]):
+        i = active[k]
+        if stick[i]:
+            along = 0.0
+            for a in range(3):
+                along += (targets[i, a] - x[i, a]) * normal[i, a]
+            for a in range(3):
+                held[k, a] = required[i] * normal[i, a] + targets[i, a] - x[i, a] - along * normal[i, a]
+        elif not grazing[i]:
+            for a in range(3):
+                friction_force[k, a] = slip_force[i] * slip_direction[i, a]
+    return held, friction_force
 
 
 @numba.njit(cache=True)
