@@ -6,7 +6,7 @@ Three measurements on the default phantom, `preview` imaging:
   tile it needs exists: contact + friction, field recovery and checks, scatterers, imaging, end to end;
 - force continuity: a slide along the vessel at a constant 3 mm, 0.5 mm steps, across tile boundaries:
   the largest change of force between neighbouring poses (target: below 2 %) away from the phantom's side
-  faces, and over the whole slide.
+  faces, the same beside the force's smooth trend, and over the whole slide.
 """
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ import tempfile
 import time
 
 import numpy as np
+import scipy.signal
 
 # The target holds away from the phantom's edges: within about this distance of a free side face the tissue
 # under the probe is measurably softer (on the default phantom the force falls from 1.22 N mid-slide to 0.84 N
@@ -71,10 +72,17 @@ def sweep_rows(quick: bool):
             else:
                 os.environ["DEFORMUS_CACHE"] = previous
     jumps = np.abs(np.diff(forces)) / np.array(forces[:-1])
+    # What the jumps are made of: the force's smooth trend (softer tissue towards a free side) and what is
+    # left beside it (a local quadratic over +-2 mm taken out): internal boundaries, or nodes entering
+    # contact, would show in the second.
+    window = min(9, len(forces) - (1 - len(forces) % 2))
+    trend = scipy.signal.savgol_filter(forces, window, 2) if window > 2 else np.asarray(forces)
+    beside_trend = np.abs(np.diff(np.asarray(forces) - trend)) / np.array(forces[:-1])
     clearance = scene.box.upper_m[1] - np.abs(slide_mm) * 1e-3 - scene.probe.face_width_m / 2
     inner = (clearance[:-1] >= EDGE_CLEARANCE_M - 1e-9) & (clearance[1:] >= EDGE_CLEARANCE_M - 1e-9)
     # a slide with no step that far from the sides has no number to put beside the target: not 0 %
     inner_jumps = jumps[inner] if inner.any() else np.full(1, np.nan)
+    inner_beside_trend = beside_trend[inner] if inner.any() else np.full(1, np.nan)
     flagged = sum(f.friction_incomplete for f, _ in frames)
     stage_ms = {name: statistics.median(1e3 * f.stage_seconds.get(name, 0.0) for f, _ in frames)
                 for name in ("contact", "friction", "displacement_field", "scatterers_deformed", "imaging")}
@@ -104,6 +112,9 @@ def sweep_rows(quick: bool):
                         f"{EDGE_CLEARANCE_M * 1e3:g} mm from the phantom's sides, %",
              "median": 100 * float(np.median(inner_jumps)), "max": 100 * float(inner_jumps.max()),
              "count": int(inner.sum()), "target": "< 2"},
+            {"measure": "the same, the smooth trend (a quadratic over +-2 mm) taken out, %",
+             "median": 100 * float(np.median(inner_beside_trend)), "max": 100 * float(inner_beside_trend.max()),
+             "count": int(inner.sum()), "target": ""},
             {"measure": "the same over the whole slide (up to 2.5 mm from the sides), %",
              "median": 100 * float(np.median(jumps)), "max": 100 * float(jumps.max()), "count": len(jumps),
              "target": ""}]
