@@ -223,6 +223,37 @@ def test_tiles_do_not_show_in_the_solution(coarse_phantom):
     assert np.allclose(other.contact_force_n, result.contact_force_n, rtol=1e-9, atol=1e-12)
 
 
+def test_a_point_left_out_of_the_solve_that_goes_through_the_probe_brings_the_whole_tile_in(coarse_phantom,
+                                                                                            monkeypatch):
+    """The iterations follow only the tile's points near the probe; if any other point ends up inside the
+    probe, the frame is solved again on the whole tile, to the same solution as when nothing is left out."""
+    scene, mechanics = coarse_phantom
+    pose = tilted_pose_mm((3, 4, -2), 12)
+    bp = back_project(scene.probe, scene.box, pose)
+    expected = contact.solve_contact(mechanics, scene.probe, pose, bp, None)
+    calls = []
+
+    def deepest_only(indenter, tile, history):  # leaves out contact nodes, which then go through the probe
+        calls.append(len(tile.points))
+        return indenter.project(tile.points_m)[0] > 1e-3
+
+    solves = []
+    solve_on_tile = contact._solve_on_tile
+
+    def recorded(*args):
+        solves.append(args[-1])  # whole_tile
+        return solve_on_tile(*args)
+
+    monkeypatch.setattr(contact, "_near_probe", deepest_only)
+    monkeypatch.setattr(contact, "_solve_on_tile", recorded)
+    result = contact.solve_contact(mechanics, scene.probe, pose, bp, None)
+    assert solves == [False, True] and len(calls) == 1
+    assert not result.problems, result.problems
+    assert expected.converged and result.tile.index == expected.tile.index
+    assert np.allclose(result.contact_force_n, expected.contact_force_n, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(result.active, expected.active)
+
+
 def test_scipy_fallback_gives_the_pardiso_numbers(scene_path, monkeypatch):
     """Without MKL PARDISO, the SuperLU fallback condenses and solves to the same numbers (round-off)."""
     if solver.backend() != "pardiso":

@@ -76,7 +76,8 @@ MIN_SLIP_RELAXATION = 1 / 64
 # A node that sticks again after slipping more often than this in one friction stage is cycling between the
 # two states: it is carried without friction (see _return_mapping).
 MAX_STICK_SLIP_SWITCHES = 3
-# A tile too small for the contact (nodes outside it penetrate) is replaced by one covering them too.
+# A solve that left out points which then penetrate is repeated on the whole tile, and a tile too small for
+# the contact (nodes outside it penetrate) is replaced by one covering them too: this many solves at most.
 MAX_TILE_ATTEMPTS = 3
 
 
