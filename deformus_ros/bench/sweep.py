@@ -75,7 +75,7 @@ def sweep_rows(quick: bool):
     # What the jumps are made of: the force's smooth trend (softer tissue towards a free side) and what is
     # left beside it (a local quadratic over +-2 mm taken out): internal boundaries, or nodes entering
     # contact, would show in the second.
-    window = min(9, len(forces) - (1 - len(forces) % 2))
+    window = min(9, len(forces) if len(forces) % 2 else len(forces) - 1)  # odd, as Savitzky-Golay needs
     trend = scipy.signal.savgol_filter(forces, window, 2) if window > 2 else np.asarray(forces)
     beside_trend = np.abs(np.diff(np.asarray(forces) - trend)) / np.array(forces[:-1])
     clearance = scene.box.upper_m[1] - np.abs(slide_mm) * 1e-3 - scene.probe.face_width_m / 2

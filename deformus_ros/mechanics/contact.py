@@ -16,8 +16,8 @@ node pulls:
   sequence, the contact nodes are those the last frame's skin puts in the probe), held by a force of three
   unknown components; return mapping lets a node whose tangential holding force exceeds
   tau0 A + alpha lambda slip with exactly that force, along the direction that pulls it towards its anchor,
-  until the stick and slip sets and the slip directions settle. It runs whenever the scene has friction and the probe touches,
-  straight-down indentation included: the skin under the face is held from spreading.
+  until the stick and slip sets and the slip directions settle. It runs whenever the scene has friction and
+  the probe touches, straight-down indentation included: the skin under the face is held from spreading.
 
 Every result carries its status -- converged, the deepest penetration of any top-surface node (inside the
 tile or not, from the recovered field), finite, smallest det F -- and `require_sound` turns a failed check
@@ -40,7 +40,7 @@ from ..scene import Friction, Probe
 from .assembly import Mechanics
 from .condensation import TILE_MARGIN_M, ContactTile, compliance_among, contact_tile, restricted_tile
 from .fields import deformation_gradient_det
-from .friction import ContactHistory, history_after, history_for, stick_targets
+from .friction import ContactHistory, history_after, history_for
 
 # A contact node counts as on the probe's surface within this (0.1 um: a thousandth of a pixel); deeper is
 # penetration, refused in every frame.
@@ -309,9 +309,9 @@ def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, rigid_disp
     if with_friction and converged and (continues or state.active.any()):
         start = time.perf_counter()
         state.released[:] = False
-        pose = getattr(indenter, "pose", None)
-        state.targets = stick_targets(x, followed.points, pose, rigid_displacement, history)
-        if history is not None:
+        if history is None:  # a first frame: the skin sticks where the probe, moved rigidly, carries it
+            state.targets = x + rigid_displacement(x)
+        else:
             _contact_from_history(indenter, state, x, followed.points, history)
         state.slip_direction = np.zeros((len(x), 3))
         state.slip_force = np.zeros(len(x))
@@ -366,17 +366,19 @@ def _contact_from_history(indenter, s: _ActiveSet, x: np.ndarray, points: np.nda
     about the face's half-width (a slide along the 5 mm elevation) those are different skin, and starting
     from the undeformed one lets the dragged skin go. Anchored nodes are held at their anchors; other
     nodes whose predicted position (the last frame's displacement) lies inside the probe touch where they
-    meet its surface, and stick there."""
-    anchored, _ = history.anchors_for(points)
+    meet its surface. Every node without an anchor, touching now or drawn in during the iterations, sticks
+    where its predicted position meets the probe: where the dragged skin touches (anchored where the
+    undragged skin would, nodes drawn in pulled the drag back). Sets the stick targets of every point."""
+    anchored, anchors = history.anchors_for(points)
     predicted = x + history.displacement_for(points)
-    predicted[anchored] = s.targets[anchored]
+    predicted[anchored] = indenter.pose.to_phantom(anchors[anchored])
     distance, normal = indenter.closest(predicted)
     touching = anchored | (distance < -PENETRATION_TOLERANCE_M)
     on_surface = predicted - distance[:, None] * normal
     s.active = touching
     s.normal[touching] = normal[touching]
     s.required[touching] = np.einsum("ij,ij->i", on_surface[touching] - x[touching], normal[touching])
-    s.targets[~anchored] = on_surface[~anchored]
+    s.targets = np.where(anchored[:, None], predicted, on_surface)
 
 
 def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | None) -> tuple[int, bool]:
@@ -398,8 +400,8 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
         if active is None or not np.array_equal(active, np.flatnonzero(s.active)):
             active = np.flatnonzero(s.active)
             dofs = (3 * active[:, None] + np.arange(3)).ravel()
-            # The compliance rows of the contact nodes, gathered once per active set (stick-slip iterations
-            # keep it); C is symmetric, and gathering its rows is contiguous, its columns are not.
+            # The compliance rows of the contact nodes (for the displacement of every followed point) and
+            # their block among themselves, gathered once per active set: stick-slip iterations keep it.
             rows = tile.compliance[dofs]
             block = compliance_among(tile.compliance, active)
             system = {}

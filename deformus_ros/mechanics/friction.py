@@ -9,7 +9,7 @@ The anchors of a frame are the deformed positions of its contact nodes, in the p
 next frame of the sequence with the displacement of the frame's whole tile. In a first frame a node is
 anchored where the probe, moved rigidly from its back-projected first-contact pose, carries the node's
 undeformed position: straight-down indentation holds the skin under the face from spreading, a tilted press
-carries it along. In a later frame a node newly touching is anchored where the skin, displaced as the last
+carries it along. In a later frame a node without an anchor is anchored where the skin, displaced as the last
 frame left it, meets the probe (`contact._contact_from_history`).
 The history is forgotten when contact is lost or the probe jumps (any point of its face moves more than
 `Friction.history_reset_m` between frames), since a single frame cannot stand for such a path.
@@ -73,17 +73,6 @@ def history_for(probe: Probe, history: ContactHistory | None, pose: Pose, reset_
     if history is None or pose_jump_m(probe, history.pose, pose) > reset_distance_m:
         return None
     return history
-
-
-def stick_targets(points_m: np.ndarray, points: np.ndarray, pose: Pose, rigid_displacement,
-                  history: ContactHistory | None) -> np.ndarray:
-    """Where each tile point (B, 3 reference positions; `points` their finite-element indices) sticks in
-    this frame, phantom frame: its anchor from the history, else its rigidly carried position."""
-    targets = points_m + rigid_displacement(points_m)
-    if history is not None:
-        known, anchors = history.anchors_for(points)
-        targets[known] = pose.to_phantom(anchors[known])
-    return targets
 
 
 def history_after(pose: Pose, points: np.ndarray, reference_m: np.ndarray, displacement_m: np.ndarray,
