@@ -58,6 +58,25 @@ def test_adhesion_lies_between_frictionless_and_fully_stuck(coarse, tilt_deg, in
     assert normal["frictionless"] < normal["adhesion"] < normal["stuck"]
 
 
+def test_a_node_stuck_on_the_rounded_edge_is_held_where_its_anchor_meets_the_probe(coarse):
+    """A first frame anchors the skin where the probe, moved rigidly, carries it: on a tilted probe's rounded
+    edge that can be millimetres outside the probe. A sticking node is held at the probe point closest to its
+    anchor. Re-projected instead onto the tangent plane at its own closest point, a node anchored d outside a
+    fillet of radius r moves by a gain of -d / r an iteration: beyond one fillet radius it jumped between two
+    planes for ever, and this frame was refused as not converged."""
+    scene, mechanics = coarse
+    pose = tilted_pose_mm((3, 4, -2), 12)
+    back_projection = back_project(scene.probe, scene.box, pose)
+    result = solve(scene, mechanics, pose, scene.friction)
+    stuck = result.stick & result.active
+    points = result.surface_points_m[stuck]
+    anchors = points + back_projection.rigid_displacement(points)
+    distance, normal = contact.ProbeIndenter(scene.probe, pose).closest(anchors)
+    assert (distance > scene.probe.fillet_radius_m).any()  # the case that cycled
+    held = points + result.surface_displacement_m[stuck]
+    assert np.abs(held - (anchors - distance[:, None] * normal)).max() < 1e-12
+
+
 def test_sliding_drags_the_vessel_until_it_slips_and_reversing_shows_hysteresis(coarse):
     scene, mechanics = coarse
     forward = np.arange(0.0, 3.01, 0.5)

@@ -443,9 +443,18 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
         distance, normal = indenter.closest(deformed)
         # Contact on the true surface: each contact node is held on the tangent plane at the probe's point
         # closest to where the node is now, re-projected every iteration until the nodes lie on the probe.
-        if _hold_on_surface(x, deformed, distance, normal, pulling, s.active, s.released, s.grazing, s.stick,
-                            s.normal, s.required, no_slip if friction is None else s.slip_direction,
-                            friction is not None):
+        # A sticking node is held at the probe point closest to its anchor instead: that is where the
+        # re-projection would converge, and on the fillet it need not converge there (for an anchor more
+        # than a fillet radius outside the probe, a node jumped between two tangent planes for ever).
+        held_at, held_distance, held_normal = deformed, distance, normal
+        stuck = np.flatnonzero(s.active & s.stick) if friction is not None else np.zeros(0, int)
+        if len(stuck):
+            held_at, held_distance, held_normal = deformed.copy(), distance.copy(), normal.copy()
+            held_at[stuck] = s.targets[stuck]
+            held_distance[stuck], held_normal[stuck] = indenter.closest(s.targets[stuck])
+        if _hold_on_surface(x, distance, held_at, held_distance, held_normal, pulling, s.active, s.released,
+                            s.grazing, s.stick, s.normal, s.required,
+                            no_slip if friction is None else s.slip_direction, friction is not None):
             changed = True
         if friction is not None:
             mapped, unsettled = _return_mapping(tile, s, friction, deformed, pulling)
@@ -457,12 +466,13 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
 
 
 @numba.njit(cache=True)
-def _hold_on_surface(x, deformed, distance, normal, pulling, active, released, grazing, stick, held_normal,
-                     required, slip_direction, with_friction):
+def _hold_on_surface(x, distance, held_at, held_distance, held_normal, pulling, active, released, grazing, stick,
+                     normal, required, slip_direction, with_friction):
     """Hold every contact node, and every other node that penetrates the probe (unless it is being pulled
-    off), on the tangent plane at its closest probe point, when any of them is off the surface; a node that
+    off), on the tangent plane at the probe point closest to `held_at` (at `held_distance` from it, outward
+    normal `held_normal`), when any of them is off the surface (`distance`: each node's own); a node that
     penetrates again after it was released in this stage is carried without friction (see `_iterate`).
-    Updates the state in place; True when it changed."""
+    Updates the state (`normal`, `required`, ...) in place; True when it changed."""
     n = active.shape[0]
     penetrating = np.zeros(n, np.bool_)
     moved = False
@@ -477,8 +487,8 @@ def _hold_on_surface(x, deformed, distance, normal, pulling, active, released, g
             continue
         along = 0.0
         for a in range(3):
-            held_normal[i, a] = normal[i, a]
-            along += (deformed[i, a] - distance[i] * normal[i, a] - x[i, a]) * normal[i, a]
+            normal[i, a] = held_normal[i, a]
+            along += (held_at[i, a] - held_distance[i] * held_normal[i, a] - x[i, a]) * held_normal[i, a]
         required[i] = along
         if penetrating[i]:
             active[i] = True
@@ -489,9 +499,9 @@ def _hold_on_surface(x, deformed, distance, normal, pulling, active, released, g
             tangential = np.empty(3)
             across = 0.0
             for a in range(3):
-                across += slip_direction[i, a] * held_normal[i, a]
+                across += slip_direction[i, a] * normal[i, a]
             for a in range(3):
-                tangential[a] = slip_direction[i, a] - across * held_normal[i, a]
+                tangential[a] = slip_direction[i, a] - across * normal[i, a]
             length = math.sqrt(tangential[0] ** 2 + tangential[1] ** 2 + tangential[2] ** 2)
             for a in range(3):
                 slip_direction[i, a] = tangential[a] / length if length > 0 else 0.0
