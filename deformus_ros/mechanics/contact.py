@@ -13,8 +13,8 @@ node pulls:
   the undeformed surface has inside the probe, projected along the beam.
 - Adhesion friction (Adams), a 2-D stick-slip law with memory (`friction.py`): once the normal contact has
   converged, every contact node starts stuck to its anchor on the probe (in a frame that continues a
-  sequence, the contact nodes are those the last frame's skin puts in the probe), held by a force of three
-  unknown components; return mapping lets a node whose tangential holding force exceeds
+  sequence, the contact nodes are those the last frame's skin puts in the probe), held at the probe point
+  closest to its anchor by a force of three unknown components; return mapping lets a node whose tangential holding force exceeds
   tau0 A + alpha lambda slip with exactly that force, along the direction that pulls it towards its anchor,
   until the stick and slip sets and the slip directions settle. It runs whenever the scene has friction and
   the probe touches, straight-down indentation included: the skin under the face is held from spreading.
