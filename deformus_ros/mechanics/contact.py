@@ -14,9 +14,9 @@ node pulls:
 - Adhesion friction (Adams), a 2-D stick-slip law with memory (`friction.py`): once the normal contact has
   converged, every contact node starts stuck to its anchor on the probe (in a frame that continues a
   sequence, the contact nodes are those the last frame's skin puts in the probe), held at the probe point
-  closest to its anchor by a force of three unknown components; return mapping lets a node whose tangential holding force exceeds
-  tau0 A + alpha lambda slip with exactly that force, along the direction that pulls it towards its anchor,
-  until the stick and slip sets and the slip directions settle. It runs whenever the scene has friction and
+  closest to its anchor by a force of three unknown components; return mapping lets a node whose
+  tangential holding force exceeds tau0 A + alpha lambda slip with exactly that force, along the direction
+  that pulls it towards its anchor, until the stick and slip sets and the slip directions settle. It runs whenever the scene has friction and
   the probe touches, straight-down indentation included: the skin under the face is held from spreading.
 
 Every result carries its status -- converged, the deepest penetration of any top-surface node (inside the
@@ -447,7 +447,7 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
         # re-projection would converge, and on the fillet it need not converge there (for an anchor more
         # than a fillet radius outside the probe, a node jumped between two tangent planes for ever).
         held_at, held_distance, held_normal = deformed, distance, normal
-        stuck = np.flatnonzero(s.active & s.stick) if friction is not None else np.zeros(0, int)
+        stuck = np.flatnonzero(s.active & s.stick)  # none in the frictionless stage
         if len(stuck):
             held_at, held_distance, held_normal = deformed.copy(), distance.copy(), normal.copy()
             held_at[stuck] = s.targets[stuck]
