@@ -13,6 +13,7 @@ from typing import Callable
 
 import numpy as np
 
+from .mechanics.mesh import LEVEL_SIZES_M
 from .pose import Pose
 from .scene import Scene
 
@@ -40,9 +41,25 @@ def coupled_elements(scene: Scene, pose: Pose,
     along = np.where(on_top, along, np.inf)
     surface = centres + np.where(on_top, along, 0.0)[:, None] * beam
     surface[on_top, 2] = skin.height_at(surface[on_top, :2])  # exactly on it (a flat top: z = 0)
-    if displacement_at is not None:
-        # The skin there has moved by u; its distance from the face along the beam changes by u . beam.
-        # (A curved skin is sampled just inside the tissue: between its nodes the mesh's skin is a chord.)
-        along = along + displacement_at(surface + skin.sample_depth_m * beam) @ beam
+    if displacement_at is None:
+        with np.errstate(invalid="ignore"):
+            return on_top & (along <= scene.coupling.gel_thickness_m + CONTACT_TOLERANCE_M)
+    # The skin there has moved by u; its distance from the face along the beam changes by u . beam.
+    # (A curved skin is sampled just inside the tissue: between its nodes the mesh's skin is a chord.)
+    along = along + displacement_at(surface + skin.sample_depth_m * beam) @ beam
     with np.errstate(invalid="ignore"):
-        return on_top & (along <= scene.coupling.gel_thickness_m + CONTACT_TOLERANCE_M)
+        coupled = on_top & (along <= scene.coupling.gel_thickness_m + CONTACT_TOLERANCE_M)
+    return _closed_below_resolution(coupled, probe.pitch_m, LEVEL_SIZES_M[scene.mesh.level][0])
+
+
+def _closed_below_resolution(coupled: np.ndarray, pitch_m: float, skin_element_m: float) -> np.ndarray:
+    """`coupled` with every run of uncoupled elements between two coupled ones that is narrower than one
+    skin element filled in. Contact is solved at the mesh's nodes: inside a contact patch a single node can
+    come loose (tens of micrometres, its neighbours holding the skin sideways), which the mechanics does not
+    resolve as a gap, and it must not blank a few columns of the image."""
+    closed = coupled.copy()
+    steps = np.diff(np.concatenate([[0], (~coupled).astype(np.int8), [0]]))
+    for start, stop in zip(np.flatnonzero(steps == 1), np.flatnonzero(steps == -1)):  # uncoupled [start, stop)
+        if start > 0 and stop < len(coupled) and (stop - start) * pitch_m < skin_element_m:
+            closed[start:stop] = True
+    return closed

@@ -233,9 +233,10 @@ def test_a_point_left_out_of_the_solve_that_goes_through_the_probe_brings_the_wh
     expected = contact.solve_contact(mechanics, scene.probe, pose, bp, None)
     calls = []
 
-    def deepest_only(indenter, tile, history):  # leaves out contact nodes, which then go through the probe
+    def deepest_only(indenter, tile, history):  # follows one point: its neighbours then go through the probe
         calls.append(len(tile.points))
-        return indenter.project(tile.points_m)[0] > 1e-3
+        overlap = indenter.project(tile.points_m)[0]
+        return overlap == overlap.max()
 
     solves = []
     solve_on_tile = contact._solve_on_tile

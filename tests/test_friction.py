@@ -47,12 +47,18 @@ def test_adhesion_lies_between_frictionless_and_fully_stuck(coarse, tilt_deg, in
                                       ("stuck", FULLY_STUCK))}
     # The friction stage runs whenever the law and the contact call for it, straight-down indentation too.
     assert results["adhesion"].stages == ("contact", "friction")
+    # The scene is symmetric about y = 0, and about x = 0 for the untilted probe: those components are zero
+    # but for the mesh's asymmetry, whose sign is arbitrary (frictionless, the skin slides freely, and on the
+    # coarse mesh they reach 10 % of the vector's size). Adhesion's lie within the largest of the two limits';
+    # every other component lies between the limits.
+    symmetric = np.array([tilt_deg == 0, True, False])
     for quantity in (lambda r: r.contact_force_n, lambda r: vessel_shift(scene, mechanics, r)):
         free, adhesion, stuck = (quantity(results[name]) for name in ("frictionless", "adhesion", "stuck"))
-        # Components that symmetry makes zero carry mesh noise: 2 % of the vector's size.
         noise = 0.02 * np.linalg.norm(adhesion)
-        assert np.all(adhesion >= np.minimum(free, stuck) - noise), (free, adhesion, stuck)
-        assert np.all(adhesion <= np.maximum(free, stuck) + noise), (free, adhesion, stuck)
+        envelope = np.maximum(np.abs(free), np.abs(stuck))
+        lower = np.where(symmetric, -envelope, np.minimum(free, stuck)) - noise
+        upper = np.where(symmetric, envelope, np.maximum(free, stuck)) + noise
+        assert np.all((lower <= adhesion) & (adhesion <= upper)), (free, adhesion, stuck)
     # Holding the skin makes the tissue stiffer under the probe.
     normal = {name: r.normal_force_n for name, r in results.items()}
     assert normal["frictionless"] < normal["adhesion"] < normal["stuck"]
@@ -103,7 +109,10 @@ def test_sliding_drags_the_vessel_until_it_slips_and_reversing_shows_hysteresis(
     assert lateral_force[-1] > 0.2 * abs(frictionless[:n, 0]).max() + 0.1
     # Back along the same path the force and the vessel lag behind: hysteresis.
     back_force, back_x = adhesion[n - 1:, 0][::-1], adhesion[n - 1:, 1][::-1]
-    assert np.all(back_force[:-1] < lateral_force[:-1] - 0.25 * lateral_force[-1])
+    # The first step back the skin sticks again and the force falls by what the first stuck step forward
+    # raised it; further back the skin slips the other way, and the force lags by most of its range.
+    assert abs((lateral_force[-1] - back_force[-2]) - steps[0]) < 0.2 * steps[0]
+    assert np.all(back_force[:-2] < lateral_force[:-2] - 0.25 * lateral_force[-1])
     assert np.all(back_x[:-1] < vessel_x[:-1])
     # Frictionless, the solution depends on the pose alone: no drag, no hysteresis.
     assert np.array_equal(frictionless[:n], frictionless[n - 1:][::-1])
@@ -170,8 +179,10 @@ def test_a_slide_along_the_elevation_converges_through_full_slip_and_keeps_its_d
     contact (which let it go)."""
     frames = _slide_along_elevation(default_simulator, 3.0)
     forces = _lateral_force(frames)
-    stuck = [int(f.contact.stick.sum()) for f in frames]
-    assert stuck[-2] <= 0.05 * frames[-2].contact.active.sum(), stuck
+    # By the last steps only low-pressure rim nodes still stick: a few per cent of the load.
+    stuck_load = [np.abs(f.contact.nodal_forces_n[f.contact.stick & f.contact.active, 2]).sum()
+                  / np.abs(f.contact.nodal_forces_n[f.contact.active, 2]).sum() for f in frames]
+    assert stuck_load[-2] <= 0.05, stuck_load
     assert np.all(np.diff(forces[:-1]) > 0) and forces[-2] > 0.25, forces
     assert forces[-1] > 0.8 * forces[-2], forces
 

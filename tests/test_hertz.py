@@ -102,7 +102,10 @@ def test_sphere_matches_hertz(block):
 
 
 def test_cylinder_matches_hertz_in_its_middle(block):
-    radius, depth, length = 0.1, 5e-5, 16e-3
+    # Half-width 2.4 mm (strain b / R 2.4 %): the edge is known to the nodes' spacing along the centre line
+    # (0.75 mm), and at half this depth the outermost touching node and the innermost free one beyond it
+    # were 17 % of b apart on one mesh.
+    radius, depth, length = 0.1, 1e-4, 16e-3
     result = contact.solve_indenter(block, cylinder := RigidRound(radius, depth, length),
                                     cylinder.rigid_displacement, depth, None)
     result.require_sound()

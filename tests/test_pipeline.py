@@ -4,7 +4,7 @@ import pytest
 
 import deformus_ros.mechanics.assembly as fem_module
 import deformus_ros.mechanics.contact as contact_module
-from deformus_ros.coupling import coupled_elements
+from deformus_ros.coupling import _closed_below_resolution, coupled_elements
 from deformus_ros.pipeline import Simulator, resolve_effects
 from deformus_ros.pose import PoseError, parse_pose_mm, tilted_pose_mm
 from deformus_ros.scene import load_scene
@@ -67,6 +67,15 @@ def test_a_tilted_probe_couples_only_where_it_touches(simulator):
     under_coupled = (frame.x_m >= coupled_x.min()) & (frame.x_m <= coupled_x.max())
     far_end = np.abs(frame.x_m - scene.probe.element_x_m[~gel].mean()) < 1.5e-3
     assert frame.envelope[np.ix_(shallow, far_end)].mean() < 0.1 * frame.envelope[np.ix_(shallow, under_coupled)].mean()
+
+
+def test_a_gap_in_the_coupling_narrower_than_a_skin_element_is_closed():
+    """Inside a contact patch a single mesh node can come loose by tens of micrometres, a gap the
+    mechanics does not resolve: a run of uncoupled elements narrower than one skin element between coupled
+    ones is closed; a wider one, or one at an end of the array (the face off the skin), is not."""
+    coupled = np.array([0, 1, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 1, 0], bool)  # gaps 1.2 and 1.8 mm
+    closed = _closed_below_resolution(coupled, pitch_m=0.3e-3, skin_element_m=1.5e-3)
+    np.testing.assert_array_equal(closed, np.array([0, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0, 0, 1, 0], bool))
 
 
 def test_a_non_finite_image_is_refused_not_shown_black(simulator, monkeypatch):

@@ -23,7 +23,7 @@ from ..paths import cache_dir
 from ..scene import Scene, tissue_labels
 from .skin_mesh import onto_skin, signed_volumes, skin_error_m, tet_gamma
 
-MESH_FORMAT_VERSION = 4
+MESH_FORMAT_VERSION = 5
 # (element size under the top surface, element size far from it), metres. The probe can touch the top
 # anywhere, and everything the imaging sees lies below where it touches.
 LEVEL_SIZES_M = {"coarse": (2.5e-3, 12e-3), "default": (1.5e-3, 9e-3), "fine": (1.0e-3, 7e-3)}
@@ -167,6 +167,11 @@ def _generate(scene: Scene, embed_circles_m, refine_half_extent_m, key: str) -> 
         gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", ELEMENTS_PER_CIRCLE)
         gmsh.option.setNumber("Mesh.MeshSizeMin", min([h_fine / RIM_REFINEMENT] + [s for _, s in wall_volumes]))
         gmsh.option.setNumber("Mesh.MeshSizeMax", h_far)
+        # MeshAdapt, not the default Frontal-Delaunay: on the flat top the frontal mesher lays its nodes in rows
+        # parallel to the box's edges (every 0.75 mm at the default size), so a probe aligned with the box
+        # met a whole row at once and a slide's force wobbled by up to 1 % a 0.5 mm step with the rows'
+        # period. MeshAdapt's nodes are in no rows, and its elements are no worse (min gamma 0.27 against 0.25).
+        gmsh.option.setNumber("Mesh.Algorithm", 1)
         gmsh.option.setNumber("Mesh.Algorithm3D", 1)
         gmsh.option.setNumber("Mesh.Optimize", 1)
         gmsh.model.mesh.generate(3)
