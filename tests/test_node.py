@@ -691,13 +691,10 @@ for i in range(n_poses):
     end = time.monotonic() + 1 / 30
     while time.monotonic() < end:
         rclpy.spin_once(node, timeout_sec=0.005)
-quiet = time.monotonic()
-while time.monotonic() - quiet < 1.5 and time.monotonic() < deadline + 30:
-    count = len(stamps)
+last_pose = t0 + (n_poses - 1) * 33_000_000
+while last_pose not in stamps and time.monotonic() < deadline + 30:
     rclpy.spin_once(node, timeout_sec=0.05)
-    if len(stamps) != count:
-        quiet = time.monotonic()
-print(json.dumps({"stamps": stamps}), flush=True)
+print(json.dumps({"stamps": stamps, "last_pose": last_pose}), flush=True)
 """
 
 
@@ -719,15 +716,19 @@ def _run_node_and_viewer(tmp_path: Path, out: Path, n_poses: int):
     viewer = subprocess.run([sys.executable, "-c", VIEWER, str(n_poses)], env=env, capture_output=True,
                             text=True, timeout=90)
     assert viewer.returncode == 0, viewer.stderr
-    return node, json.loads(viewer.stdout.strip().splitlines()[-1])["stamps"]
+    return node, json.loads(viewer.stdout.strip().splitlines()[-1])
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
 def test_console_script_node_serves_another_process_and_signals_leave_a_readable_bag(tmp_path, sig):
     out = tmp_path / "live.mcap"
-    node, received = _run_node_and_viewer(tmp_path, out, n_poses=15)
+    node, viewed = _run_node_and_viewer(tmp_path, out, n_poses=15)
+    received = viewed["stamps"]
     try:
-        assert len(received) >= 10, f"only {len(received)} images reached the viewer"
+        # Realtime mode drops the poses that arrive while a frame is being made, as many as the machine's
+        # speed makes it: how many images come is not this test's business, but the newest pose is always
+        # served, so the last one's image arrives.
+        assert viewed["last_pose"] in received, f"{len(received)} images reached the viewer, not the last pose's"
         assert received == sorted(received)
         node.send_signal(sig)
         log = node.communicate(timeout=30)[0]
