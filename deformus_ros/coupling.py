@@ -41,14 +41,14 @@ def coupled_elements(scene: Scene, pose: Pose,
     along = np.where(on_top, along, np.inf)
     surface = centres + np.where(on_top, along, 0.0)[:, None] * beam
     surface[on_top, 2] = skin.height_at(surface[on_top, :2])  # exactly on it (a flat top: z = 0)
-    if displacement_at is None:
-        with np.errstate(invalid="ignore"):
-            return on_top & (along <= scene.coupling.gel_thickness_m + CONTACT_TOLERANCE_M)
-    # The skin there has moved by u; its distance from the face along the beam changes by u . beam.
-    # (A curved skin is sampled just inside the tissue: between its nodes the mesh's skin is a chord.)
-    along = along + displacement_at(surface + skin.sample_depth_m * beam) @ beam
+    if displacement_at is not None:
+        # The skin there has moved by u; its distance from the face along the beam changes by u . beam.
+        # (A curved skin is sampled just inside the tissue: between its nodes the mesh's skin is a chord.)
+        along = along + displacement_at(surface + skin.sample_depth_m * beam) @ beam
     with np.errstate(invalid="ignore"):
         coupled = on_top & (along <= scene.coupling.gel_thickness_m + CONTACT_TOLERANCE_M)
+    if displacement_at is None:  # undeformed skin: no mesh node can have come loose
+        return coupled
     return _closed_below_resolution(coupled, probe.pitch_m, LEVEL_SIZES_M[scene.mesh.level][0])
 
 

@@ -16,8 +16,9 @@ node pulls:
   sequence, the contact nodes are those the last frame's skin puts in the probe), held at the probe point
   closest to its anchor by a force of three unknown components; return mapping lets a node whose
   tangential holding force exceeds tau0 A + alpha lambda slip with exactly that force, along the direction
-  that pulls it towards its anchor, until the stick and slip sets and the slip directions settle. It runs whenever the scene has friction and
-  the probe touches, straight-down indentation included: the skin under the face is held from spreading.
+  that pulls it towards its anchor, until the stick and slip sets and the slip directions settle. It runs
+  whenever the scene has friction and the probe touches, straight-down indentation included: the skin under
+  the face is held from spreading.
 
 Every result carries its status -- converged, the deepest penetration of any top-surface node (inside the
 tile or not, from the recovered field), finite, smallest det F -- and `require_sound` turns a failed check
