@@ -151,11 +151,10 @@ class Simulator:
             start = time.perf_counter()
             self.mechanics()
             seconds["fem_precompute"] = time.perf_counter() - start
-            if self.scene.mechanics.model == "neo_hookean":  # its model and preconditioner, not frame 1's
+            if self.scene.mechanics.model == "neo_hookean":  # its model, not frame 1's
                 from .mechanics.hyperelastic import model_for
                 start = time.perf_counter()
                 model_for(self._mechanics, self.scene)
-                self._mechanics.preconditioner()
                 seconds["neo_hookean_precompute"] = time.perf_counter() - start
         return seconds
 

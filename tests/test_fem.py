@@ -116,7 +116,11 @@ def test_uniaxial_compression_is_exact(scene_path, order):
     strain = d / depth
     exact = np.stack([poisson * strain * (x[:, 0] + size / 2), poisson * strain * (x[:, 1] + size / 2),
                       -strain * (x[:, 2] + depth)], axis=1)
-    assert np.abs(u - exact).max() < 1e-9 * d
+    # The contact nodes are exact (the tile's compliance); the rest carry the single-precision recovery's
+    # error, bounded by its residual tolerance (measured 3e-5 of d with P1, 2e-4 with P2).
+    top = mechanics.top_points
+    assert np.abs(u[top] - exact[top]).max() < 1e-9 * d
+    assert np.abs(u - exact).max() < fem.RECOVERY_RESIDUAL_TOLERANCE * d
     force = young * strain * size * size
     assert result.normal_force_n == pytest.approx(force, rel=1e-9)
     if order == 1:  # P2's nodal forces under a uniform pressure are not area-proportional (vertices: 0)
@@ -171,7 +175,10 @@ def test_condensed_solve_equals_full_solve(coarse_phantom):
     u[free] = solution[:len(free)]
     full = u[mechanics.point_dofs]
     condensed = result.point_displacement_m
-    assert np.abs(full - condensed).max() < 1e-10 * np.abs(condensed).max()
+    scale, tile = np.abs(condensed).max(), result.tile.points
+    assert np.abs(full[tile] - condensed[tile]).max() < 1e-10 * scale
+    # Off the tile, the single-precision recovery's error (5e-6 of the largest displacement measured here).
+    assert np.abs(full - condensed).max() < fem.RECOVERY_RESIDUAL_TOLERANCE * scale
     normal_force = np.einsum("ij,ij->i", result.nodal_forces_n[active], normal)
     assert np.abs(-solution[len(free):] - normal_force).max() < 1e-8 * np.abs(normal_force).max()
 
@@ -218,8 +225,11 @@ def test_tiles_do_not_show_in_the_solution(coarse_phantom):
                                          bp.rigid_displacement, bp.indentation_m, scene.friction, None, timings,
                                          True)
     assert other.converged and result.converged
-    scale = np.abs(result.point_displacement_m).max()
-    assert np.abs(other.point_displacement_m - result.point_displacement_m).max() < 1e-9 * scale
+    scale, tile = np.abs(result.point_displacement_m).max(), result.tile.points
+    difference = np.abs(other.point_displacement_m - result.point_displacement_m)
+    assert difference[tile].max() < 1e-9 * scale
+    # Off the tiles, each field carries the single-precision recovery's error (3e-6 of the scale measured).
+    assert difference.max() < fem.RECOVERY_RESIDUAL_TOLERANCE * scale
     assert np.allclose(other.contact_force_n, result.contact_force_n, rtol=1e-9, atol=1e-12)
 
 

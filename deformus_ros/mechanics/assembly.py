@@ -19,11 +19,19 @@ import scipy.sparse as sp
 
 from ..paths import cache_dir
 from ..scene import Scene
-from .fields import P2_LOCAL_EDGES, deformation_gradient_det, locate_points, prepare_point_location
+from .fields import (P2_LOCAL_EDGES, averaged_principal_strain, deformation_gradient_det, displacement_at,
+                     prepare_point_location)
 from .mesh import TetMesh, build_mesh, mesh_key
 from .solver import Factorisation
 
 FEM_FORMAT_VERSION = 3
+# A recovered field is accepted at this relative residual |f - K u| / |f|. In one single-precision solve the
+# default mesh reaches 0.6-1.2e-4 along the freehand sweep, where the displacement's error is 0.3-2e-4 of its
+# largest value (at most 0.6 um: a three-hundredth of a wavelength, far below what moves speckle). The contact
+# tile's own points take the tile's exact double-precision displacements (`contact.py`), so the contact
+# checks never see this error.
+RECOVERY_RESIDUAL_TOLERANCE = 5e-4
+MAX_RECOVERY_REFINEMENTS = 2
 SUPPORTS = ("fixed", "roller")
 _MEMORY: dict[str, "Mechanics"] = {}
 
@@ -59,27 +67,51 @@ class Mechanics:
         return self._runtime["free"]
 
     def factorisation(self) -> Factorisation:
+        """The stiffness factorised in double precision: built only where a single-precision recovery misses
+        its residual tolerance (`displacement_from_forces`)."""
         return self._factorised("factor", single_precision=False)
 
-    def preconditioner(self) -> Factorisation:
-        """The stiffness factorised in single precision: it preconditions the neo-Hookean tangent solves,
-        whose accuracy is set by their own residual, at about two thirds of a double-precision solve's cost."""
-        return self._factorised("preconditioner", single_precision=True)
+    def single_precision_factor(self) -> Factorisation:
+        """The stiffness factorised in single precision. A solve reads the whole factor from memory, so half
+        the bytes take about two thirds of the time (82 -> 54 ms on the default mesh, 2 cores; 63 ms with the
+        residual's check); it recovers every frame's field and preconditions the neo-Hookean tangent solves."""
+        return self._factorised("single", single_precision=True)
 
     def _factorised(self, name: str, single_precision: bool) -> Factorisation:
         """The free-DOF stiffness factorised once per process and precision."""
         if name not in self._runtime:
-            free = self.free_dofs
-            self._runtime[name] = Factorisation(self.stiffness[free][:, free].tocsr(),
-                                                single_precision=single_precision)
+            self._runtime[name] = Factorisation(self.free_stiffness, single_precision=single_precision)
         return self._runtime[name]
 
+    @property
+    def free_stiffness(self) -> sp.csr_matrix:
+        if "free_stiffness" not in self._runtime:
+            free = self.free_dofs
+            self._runtime["free_stiffness"] = self.stiffness[free][:, free].tocsr()
+        return self._runtime["free_stiffness"]
+
     def displacement_from_forces(self, points: np.ndarray, forces_n: np.ndarray) -> np.ndarray:
-        """Displacement of every point (P x 3) under nodal forces (B x 3) on the points `points` (B,)."""
+        """Displacement of every point (P x 3) under nodal forces (B x 3) on the points `points` (B,).
+
+        Solved with the single-precision factor, its residual computed in double: accepted at a relative
+        residual below RECOVERY_RESIDUAL_TOLERANCE, else refined (each step one more single-precision solve
+        of the residual), and solved with the double-precision factor if MAX_RECOVERY_REFINEMENTS do not
+        reach it (near-incompressible tissue, whose stiffness single precision cannot resolve)."""
         load = np.zeros(self.stiffness.shape[0])
         load[self.point_dofs[points].ravel()] = np.asarray(forces_n, dtype=float).ravel()
+        rhs = load[self.free_dofs]
+        stiffness, factor = self.free_stiffness, self.single_precision_factor()
+        solution = factor.solve(rhs)
+        threshold = RECOVERY_RESIDUAL_TOLERANCE * np.linalg.norm(rhs)
+        for _ in range(MAX_RECOVERY_REFINEMENTS + 1):
+            residual = rhs - stiffness @ solution
+            if np.linalg.norm(residual) <= threshold:
+                break
+            solution = solution + factor.solve(residual)
+        else:
+            solution = self.factorisation().solve(rhs)
         u = np.zeros(self.stiffness.shape[0])
-        u[self.free_dofs] = self.factorisation().solve(load[self.free_dofs])
+        u[self.free_dofs] = solution
         return u[self.point_dofs]
 
     def support_reaction_n(self, point_displacement_m: np.ndarray) -> np.ndarray:
@@ -117,7 +149,7 @@ def precompute(scene: Scene, *, bottom_support: str = "fixed",
             _save(path, mechanics)
     # A frame's field recovery and point location need these; pay for them at start, not in frame 1.
     start = time.perf_counter()
-    mechanics.factorisation()
+    mechanics.single_precision_factor()
     mechanics.seconds["factorise"] = time.perf_counter() - start
     prepare_point_location(mechanics)
     _compile_field_kernels(mechanics)
@@ -127,9 +159,12 @@ def precompute(scene: Scene, *, bottom_support: str = "fixed",
 
 
 def _compile_field_kernels(mechanics: Mechanics) -> None:
-    """Run point location and det F once, so their JIT compilation (or cache load) is not a frame's."""
-    locate_points(mechanics, mechanics.top_points_m[:1])
-    deformation_gradient_det(mechanics, np.zeros_like(mechanics.points_m))
+    """Run point location, interpolation, det F and the strain measure once, so their JIT compilation (or
+    cache load) is not a frame's."""
+    at_rest = np.zeros_like(mechanics.points_m)
+    displacement_at(mechanics, at_rest, mechanics.top_points_m[:1])
+    deformation_gradient_det(mechanics, at_rest)
+    averaged_principal_strain(mechanics, at_rest, within_xy_m=(np.zeros(2), np.zeros(2)))
 
 
 def _fem_key(scene: Scene, bottom_support: str, embed_circles_m, refine_half_extent_m) -> str:

@@ -327,6 +327,10 @@ def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, rigid_disp
 
     start = time.perf_counter()
     field = mechanics.displacement_from_forces(followed.points, state.forces)
+    # The tile's points exactly, from its double-precision compliance: the checks below hold contact nodes to
+    # 0.1 um, below the single-precision recovery's error elsewhere (see assembly.RECOVERY_RESIDUAL_TOLERANCE).
+    loaded = (3 * np.flatnonzero(near)[:, None] + np.arange(3)).ravel()
+    field[tile.points] = (state.forces.ravel() @ tile.compliance[loaded]).reshape(-1, 3)  # it is symmetric
     top = mechanics.top_points_m + field[mechanics.top_points]
     gap = indenter.signed_distance(top)
     min_det_f = float(deformation_gradient_det(mechanics, field).min()) if np.all(np.isfinite(field)) else np.nan

@@ -160,7 +160,7 @@ class _TileSolver:
         self.free = np.zeros(model.n_dofs, dtype=bool)
         self.free[mechanics.free_dofs] = True
         self.tile_dofs = mechanics.point_dofs[tile.points]  # (B, 3)
-        self.factor = mechanics.preconditioner()
+        self.factor = mechanics.single_precision_factor()
         n = len(tile.points)
         self.compliance4 = tile.compliance.reshape(n, 3, n, 3)
         # Converts a constraint violation (m) into a force for the line search's merit.

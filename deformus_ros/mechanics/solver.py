@@ -109,9 +109,8 @@ class _Pardiso:
 class Factorisation:
     """A factorised symmetric positive definite matrix: `solve(rhs)`.
 
-    `single_precision`: the factor in 32-bit floats, for a preconditioner only (about 1e-4 relative error
-    on the default mesh). A solve is bound by reading the factor from memory, so half the bytes take about
-    two thirds of the time (85 -> 57 ms on the default mesh, 2 cores)."""
+    `single_precision`: the factor in 32-bit floats (about 3e-5 relative error on the default mesh): for a
+    caller that checks its residual or only preconditions (`Mechanics.single_precision_factor`)."""
 
     def __init__(self, matrix: sp.csr_matrix, single_precision: bool = False):
         if _PARDISO is not None:
