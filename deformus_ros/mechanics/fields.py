@@ -273,18 +273,23 @@ def averaged_principal_strain(mechanics: Mechanics, point_displacement_m: np.nda
     if point_displacement_m is None:
         return 0.0
     centroid, volume, nodes, gradient = _centroid_strain_operators(mechanics)
-    if within_xy_m is None:
-        elements = np.arange(len(volume))
-    else:
-        elements = np.flatnonzero(np.all((centroid[:, :2] >= within_xy_m[0]) & (centroid[:, :2] <= within_xy_m[1]),
-                                         axis=1))
-    if not len(elements):
-        return 0.0
     cell = averaging_length_m / 2
-    index = np.floor(centroid[elements] / cell).astype(np.int64)
-    index -= index.min(axis=0)
-    return float(_largest_cube_strain(elements, index, nodes, gradient, volume,
-                                      np.ascontiguousarray(point_displacement_m, dtype=float),
+    key = ("strain_cells", cell)
+    if key not in mechanics._runtime:  # each element's cell: fixed, like the mesh
+        mechanics._runtime[key] = np.floor(centroid / cell).astype(np.int64)
+    index = mechanics._runtime[key]
+    if within_xy_m is None:
+        lower_xy, upper_xy = np.full(2, -np.inf), np.full(2, np.inf)
+        cells_lower, cells_upper = index.min(axis=0), index.max(axis=0)
+    else:
+        lower_xy, upper_xy = (np.asarray(c, dtype=float) for c in within_xy_m)
+        # The rectangle's cells (an element's centroid in it lies in them), through the whole depth.
+        cells_lower = np.concatenate([np.floor(lower_xy / cell), index[:, 2].min(keepdims=True)]).astype(np.int64)
+        cells_upper = np.concatenate([np.floor(upper_xy / cell), index[:, 2].max(keepdims=True)]).astype(np.int64)
+    if np.any(cells_upper < cells_lower):
+        return 0.0
+    return float(_largest_cube_strain(centroid, index, lower_xy, upper_xy, cells_lower, cells_upper, nodes,
+                                      gradient, volume, np.ascontiguousarray(point_displacement_m, dtype=float),
                                       0.5 * averaging_length_m ** 3))
 
 
@@ -308,23 +313,29 @@ def _centroid_strain_operators(mechanics: Mechanics):
 
 
 @numba.njit(cache=True)
-def _largest_cube_strain(elements, index, nodes, gradient, volume, u, least_tissue_m3):
-    """Volume-averaged strain tensor per cube of 2 x 2 x 2 cells (cells indexed by `index`, per element),
-    over cubes holding at least `least_tissue_m3` of tissue; returns the largest |principal strain|."""
+def _largest_cube_strain(centroid, index, lower_xy, upper_xy, cells_lower, cells_upper, nodes, gradient, volume,
+                         u, least_tissue_m3):
+    """Volume-averaged strain tensor per cube of 2 x 2 x 2 cells (cells indexed by `index`, per element) of
+    the elements whose centroid lies above the rectangle [lower_xy, upper_xy] (their cells within
+    [cells_lower, cells_upper]), over cubes holding at least `least_tissue_m3` of tissue; returns the largest
+    |principal strain|."""
     shape = np.zeros(3, np.int64)
     for d in range(3):
-        shape[d] = index[:, d].max() + 2
+        shape[d] = cells_upper[d] - cells_lower[d] + 2
     weighted = np.zeros((shape[0], shape[1], shape[2], 6))
     filled = np.zeros((shape[0], shape[1], shape[2]))
     grad_u = np.zeros((3, 3))
-    for m in range(elements.shape[0]):
-        e = elements[m]
+    for e in range(volume.shape[0]):
+        if not (lower_xy[0] <= centroid[e, 0] <= upper_xy[0] and lower_xy[1] <= centroid[e, 1] <= upper_xy[1]):
+            continue
         grad_u[:] = 0.0
         for k in range(nodes.shape[1]):
             for c in range(3):
                 for d in range(3):
                     grad_u[c, d] += u[nodes[e, k], c] * gradient[e, k, d]
-        i, j, k = index[m, 0], index[m, 1], index[m, 2]
+        i = index[e, 0] - cells_lower[0]
+        j = index[e, 1] - cells_lower[1]
+        k = index[e, 2] - cells_lower[2]
         v = volume[e]
         weighted[i, j, k, 0] += v * grad_u[0, 0]
         weighted[i, j, k, 1] += v * grad_u[1, 1]
@@ -344,10 +355,16 @@ def _largest_cube_strain(elements, index, nodes, gradient, volume, u, least_tiss
                     for b in range(2):
                         for c in range(2):
                             tissue += filled[i + a, j + b, k + c]
-                            mean += weighted[i + a, j + b, k + c]
                 if tissue < least_tissue_m3:
                     continue
-                largest = max(largest, _largest_symmetric_eigenvalue(mean / tissue))
+                for a in range(2):
+                    for b in range(2):
+                        for c in range(2):
+                            for t in range(6):
+                                mean[t] += weighted[i + a, j + b, k + c, t]
+                for t in range(6):
+                    mean[t] /= tissue
+                largest = max(largest, _largest_symmetric_eigenvalue(mean))
     return largest
 
 
