@@ -12,10 +12,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
+import numba
 import numpy as np
 
 from .pose import Pose
-from .scatterers import ScattererSet, fetch_box, field_of_view_box
+from .scatterers import ScattererSet, fetch_box, field_of_view_box, inside_oriented_box
 from .scene import Scene
 
 EXPANSION_MARGIN_M = 0.5e-3
@@ -44,10 +45,33 @@ def deformed_field_of_view(scene: Scene, pose: Pose, displacement_at: Callable[[
     expansion = (np.broadcast_to(np.asarray(max_displacement_m, dtype=float), (3,)) + EXPANSION_MARGIN_M
                  if expand else np.zeros(3))
     reference = fetch_box(scene, pose, lower - expansion, upper + expansion, seed)
-    moved = reference.positions_m + displacement_at(reference.positions_m)
-    has_tissue = np.all(np.isfinite(moved), axis=1)
-    moved_safe = np.where(has_tissue[:, None], moved, 0.0)
-    probe_frame = pose.to_probe(moved_safe)
-    keep = has_tissue & np.all((probe_frame >= lower) & (probe_frame <= upper), axis=1)
-    deformed = ScattererSet(moved_safe[keep], reference.amplitudes[keep], reference.labels[keep])
+    displacement = displacement_at(reference.positions_m)
+    moved, keep, has_tissue = _moved_into_view(reference.positions_m, np.ascontiguousarray(displacement, dtype=float),
+                                               pose.position_m, np.ascontiguousarray(pose.rotation), lower, upper)
+    deformed = ScattererSet(moved[keep], reference.amplitudes[keep], reference.labels[keep])
     return DeformedScatterers(deformed, len(reference), int(np.count_nonzero(~has_tissue)), expansion)
+
+
+def warm_up() -> None:
+    """Compile (or load) the kernel a deformed frame runs here, so that no frame pays for it."""
+    point = np.zeros((1, 3))
+    _moved_into_view(point, point, np.zeros(3), np.eye(3), -np.ones(3), np.ones(3))
+
+
+@numba.njit(cache=True, parallel=True)
+def _moved_into_view(positions, displacement, position, rotation, lower, upper):
+    """Each point moved by its displacement; whether it has one (finite), and whether it then lies in the box
+    [lower, upper] of the frame (position, rotation)."""
+    n = positions.shape[0]
+    moved = np.empty((n, 3))
+    keep = np.zeros(n, dtype=np.bool_)
+    has_tissue = np.zeros(n, dtype=np.bool_)
+    for p in numba.prange(n):
+        x = positions[p, 0] + displacement[p, 0]
+        y = positions[p, 1] + displacement[p, 1]
+        z = positions[p, 2] + displacement[p, 2]
+        moved[p, 0], moved[p, 1], moved[p, 2] = x, y, z
+        if np.isfinite(x) and np.isfinite(y) and np.isfinite(z):
+            has_tissue[p] = True
+            keep[p] = inside_oriented_box(x, y, z, position, rotation, lower, upper, 0.0)
+    return moved, keep, has_tissue

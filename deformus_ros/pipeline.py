@@ -20,7 +20,7 @@ import numpy as np
 
 from . import imaging
 from .coupling import coupled_elements
-from .deformation import deformed_field_of_view
+from .deformation import deformed_field_of_view, warm_up as deformation_warm_up
 from .pose import Pose, PoseError
 from .scatterers import fetch_box, fetch_field_of_view, field_of_view_box
 from .scene import PRESETS, Scene, SceneError
@@ -141,6 +141,7 @@ class Simulator:
         seconds = {"jit_warm_up": imaging.warm_up(self.scene.probe, self.scene.acquisition, self.preset)}
         start = time.perf_counter()
         fetch_box(self.scene, Pose(np.zeros(3), np.diag([1.0, -1.0, -1.0])), np.full(3, -1e-3), np.full(3, 1e-3))
+        deformation_warm_up()
         seconds["jit_scatterers"] = time.perf_counter() - start
         if not self.scene.skin.flat:  # a curved skin's ray search is compiled code too
             from .backprojection import back_project

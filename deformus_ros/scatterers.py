@@ -176,7 +176,8 @@ def _scatterer(key, serial, h, i, j, k):
 
 
 @numba.njit(cache=True, inline="always")
-def _inside(x, y, z, position, rotation, lower, upper, slack):
+def inside_oriented_box(x, y, z, position, rotation, lower, upper, slack):
+    """Whether the point lies in the box [lower, upper] (grown by slack) of the frame (position, rotation)."""
     # Probe-frame coordinates are the phantom offset projected on the probe axes (rotation's columns).
     dx, dy, dz = x - position[0], y - position[1], z - position[2]
     for a in range(3):
@@ -199,7 +200,8 @@ def _scatterers_in_oriented_box(cell_lower, cell_upper, h, seed, mean_per_cell, 
         i = cell_lower[0] + c // (ny * nz)
         j = cell_lower[1] + (c // nz) % ny
         k = cell_lower[2] + c % nz
-        if _inside((i + 0.5) * h, (j + 0.5) * h, (k + 0.5) * h, position, rotation, lower, upper, cell_slack):
+        if inside_oriented_box((i + 0.5) * h, (j + 0.5) * h, (k + 0.5) * h, position, rotation, lower, upper,
+                               cell_slack):
             counts[c] = _poisson_count(_cell_key(seed, i, j, k), mean_per_cell)
     offsets = np.zeros(n_cells + 1, dtype=np.int64)
     offsets[1:] = np.cumsum(counts)
@@ -221,7 +223,7 @@ def _scatterers_in_oriented_box(cell_lower, cell_upper, h, seed, mean_per_cell, 
             points[slot, 0], points[slot, 1], points[slot, 2] = x, y, z
             amplitudes[slot] = a
             thinning[slot] = _uniform(thinning_stream, s)
-            keep[slot] = (_inside(x, y, z, position, rotation, lower, upper, 0.0)
+            keep[slot] = (inside_oriented_box(x, y, z, position, rotation, lower, upper, 0.0)
                           and box_lower[0] <= x <= box_upper[0] and box_lower[1] <= y <= box_upper[1]
                           and box_lower[2] <= z <= box_upper[2])
     return points[keep], amplitudes[keep], thinning[keep]
