@@ -1,25 +1,38 @@
 """Stage C, second half: move the reference scatterers with the displacement field, keep what is imaged.
 
 A scatterer seen at the current pose P sits at X + u(X), where X is its reference (undeformed) position.
-Any such X lies within max|u_a| of the field of view at P along each probe axis a, so fetching the reference
-map in the field of view grown by the largest displacement along each axis (plus a margin), displacing, and
-cropping back to the real field of view
-at P gives exactly the scatterers that belong in the image. Fetching only the real field of view (the
-ablation) loses those that moved in from outside it, which leaves voids near the probe (paper, Table 2).
+An X outside the field of view at P lies beyond one of its faces by at most how far tissue moves in through
+that face, so fetching the reference map in the field of view grown by each face's inflow (plus a margin;
+`mechanics.displacement_bounds_in_box`), displacing, and cropping back to the real field of view at P gives
+exactly the scatterers that belong in the image. Under a probe that inflow is about the indentation through
+the face under the probe and little elsewhere. Fetching only the real field of view (the ablation) loses
+those that moved in from outside it, which leaves voids near the probe (paper, Table 2).
+
+A sequence's frames draw their reference scatterers through a `ScattererCache`: 2 mm blocks of cells, each
+located in the mesh once and kept, so a frame draws and locates only the blocks it sees for the first time.
 """
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Callable
 
 import numba
 import numpy as np
 
+from .mechanics.fields import PointLocation
 from .pose import Pose
-from .scatterers import ScattererSet, fetch_box, field_of_view_box, inside_oriented_box
+from .scatterers import (ScattererSet, fetch_blocks, fetch_box, field_of_view_box, inside_oriented_box,
+                         select_in_box, shadowed)
 from .scene import Scene
 
 EXPANSION_MARGIN_M = 0.5e-3
+# The scatterer cache keeps blocks of this many cells a side (2 mm at the default 1 mm cells: little beyond the
+# expanded view is drawn, and a hand-held sequence, about 1 mm a frame at 30 Hz, draws a new layer of blocks
+# every other frame) and at most this many blocks (about 50 MB; a tilted view needs about 2500).
+BLOCK_CELLS = 2
+MAX_CACHED_BLOCKS = 4096
 
 
 @dataclass(frozen=True)
@@ -27,35 +40,112 @@ class DeformedScatterers:
     scatterers: ScattererSet  # deformed positions (phantom frame), in the real field of view at the pose
     fetched: int  # reference scatterers fetched (the expanded field of view)
     dropped_outside_tissue: int  # no displacement there: void lumen or outside the mesh
-    expansion_m: np.ndarray  # how far the field of view was grown on both sides along each probe axis
+    expansion_m: np.ndarray  # (2, 3) how far the field of view was grown at the lower and upper end of each axis
 
 
-def deformed_field_of_view(scene: Scene, pose: Pose, displacement_at: Callable[[np.ndarray], np.ndarray],
-                           max_displacement_m, *, expand: bool = True,
-                           seed: int | None = None) -> DeformedScatterers:
+class ScattererCache:
+    """The reference scatterers of recently imaged blocks of cells, each with where it lies in the mesh
+    (`locate(points)`: e.g. `mechanics.locate_points` bound to one mechanics), kept between the frames of a
+    sequence: a frame draws and locates only the blocks its expanded view enters for the first time.
+
+    A block's scatterers are a pure function of its cells and the seed, so what a frame gets does not depend
+    on what was cached: the scatterers `fetch_box` draws in the same box (`tests/test_deformation.py`), in
+    block order (blocks in x, y, z order, then their cells), the same for any history. The least recently
+    used blocks are dropped beyond MAX_CACHED_BLOCKS. One cache serves one scene and mesh."""
+
+    def __init__(self, scene: Scene, locate: Callable[[np.ndarray], PointLocation],
+                 max_blocks: int = MAX_CACHED_BLOCKS):
+        self.scene, self.locate, self.max_blocks = scene, locate, max_blocks
+        self.blocks_drawn = 0
+        self._blocks: OrderedDict[tuple, tuple] = OrderedDict()
+        self._lock = threading.Lock()  # a simulator's frames may be rendered from more than one thread
+
+    def fetch(self, pose: Pose, lower_probe_m, upper_probe_m, seed: int | None = None):
+        """The scatterers in an oriented box (corners in the frame of `pose`), shadowed at `pose`, and their
+        location in the mesh (`locate`'s result)."""
+        blocks = self._blocks_meeting(pose, np.asarray(lower_probe_m, float), np.asarray(upper_probe_m, float))
+        keys = [(seed, *block) for block in blocks.tolist()]
+        with self._lock:
+            missing = [n for n, key in enumerate(keys) if key not in self._blocks]
+            if missing:
+                self._draw(blocks[missing], [keys[n] for n in missing], seed)
+            parts = []
+            for key in keys:
+                self._blocks.move_to_end(key)
+                parts.append(self._blocks[key])
+            while len(self._blocks) > max(self.max_blocks, len(keys)):
+                self._blocks.popitem(last=False)
+        positions, amplitudes, labels, element, shape_values = (
+            np.concatenate([part[f] for part in parts]) if parts else None for f in range(5))
+        if positions is None:
+            empty = fetch_box(self.scene, pose, lower_probe_m, upper_probe_m, seed)
+            return empty, self.locate(empty.positions_m)
+        index = select_in_box(positions, pose, lower_probe_m, upper_probe_m)
+        location = PointLocation(element[index], shape_values[index])
+        chosen = ScattererSet(positions[index], amplitudes[index], labels[index])
+        return shadowed(self.scene, chosen, pose), location
+
+    def _blocks_meeting(self, pose: Pose, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+        """Lowest cells (K x 3) of the blocks, within the phantom, that the oriented box meets, in x, y, z order."""
+        scene, h = self.scene, self.scene.scatterers.cell_size_m
+        side = BLOCK_CELLS * h
+        corners = pose.to_phantom(np.array([[(lower, upper)[b >> a & 1][a] for a in range(3)] for b in range(8)]))
+        first = np.floor(np.maximum(corners.min(axis=0), scene.box.lower_m) / side).astype(np.int64)
+        last = np.floor(np.minimum(corners.max(axis=0), scene.box.upper_m) / side).astype(np.int64)
+        if np.any(last < first):
+            return np.zeros((0, 3), np.int64)
+        grid = np.stack(np.meshgrid(*(np.arange(a, b + 1) for a, b in zip(first, last)), indexing="ij"), axis=-1)
+        grid = grid.reshape(-1, 3)
+        centres = pose.to_probe((grid + 0.5) * side)
+        slack = side * np.sqrt(3.0) / 2
+        meets = np.all((centres >= lower - slack) & (centres <= upper + slack), axis=1)
+        return grid[meets] * BLOCK_CELLS
+
+    def _draw(self, blocks: np.ndarray, keys: list, seed: int | None) -> None:
+        drawn, counts = fetch_blocks(self.scene, blocks, BLOCK_CELLS, seed)
+        location = self.locate(drawn.positions_m)
+        ends = np.cumsum(counts)
+        for key, start, end in zip(keys, ends - counts, ends):
+            self._blocks[key] = (drawn.positions_m[start:end], drawn.amplitudes[start:end], drawn.labels[start:end],
+                                 location.element[start:end], location.shape_values[start:end])
+        self.blocks_drawn += len(keys)
+
+
+def deformed_field_of_view(scene: Scene, pose: Pose, displacement_at: Callable[..., np.ndarray],
+                           max_displacement_m, *, expand: bool = True, seed: int | None = None,
+                           cache: ScattererCache | None = None) -> DeformedScatterers:
     """The deformed scatterers in the field of view at `pose`.
 
-    `max_displacement_m` bounds |u| near the view: one number, or one per probe axis (lateral, elevation,
-    beam), which keeps the expanded volume small where the field is (elevation under a linear probe).
-    `displacement_at(points)` gives u at reference positions (NaN where there is no tissue to move them).
+    `max_displacement_m` bounds how far tissue moves into the view: one number; one per probe axis
+    (lateral, elevation, beam); or one per face (2 x 3: the lower ends, then the upper ends, as
+    `displacement_bounds_in_box` gives them), which keeps the expanded volume small where little flows in.
+    `displacement_at(points)` gives u at reference positions (NaN where there is no tissue to move them);
+    with a `cache`, the scatterers come from it and `displacement_at(points, location)` is given where they
+    lie in the mesh too.
     Scatterers pushed inside the probe need no test of their own: the rigid body lies behind its face
     (probe z <= 0), and the view starts at the face, so the crop drops them.
     """
     lower, upper = field_of_view_box(scene)
-    expansion = (np.broadcast_to(np.asarray(max_displacement_m, dtype=float), (3,)) + EXPANSION_MARGIN_M
-                 if expand else np.zeros(3))
-    reference = fetch_box(scene, pose, lower - expansion, upper + expansion, seed)
-    displacement = displacement_at(reference.positions_m)
+    expansion = (np.broadcast_to(np.asarray(max_displacement_m, dtype=float), (2, 3)) + EXPANSION_MARGIN_M
+                 if expand else np.zeros((2, 3)))
+    if cache is None:
+        reference = fetch_box(scene, pose, lower - expansion[0], upper + expansion[1], seed)
+        displacement = displacement_at(reference.positions_m)
+    else:
+        reference, location = cache.fetch(pose, lower - expansion[0], upper + expansion[1], seed)
+        displacement = displacement_at(reference.positions_m, location)
     moved, keep, has_tissue = _moved_into_view(reference.positions_m, np.ascontiguousarray(displacement, dtype=float),
                                                pose.position_m, np.ascontiguousarray(pose.rotation), lower, upper)
     deformed = ScattererSet(moved[keep], reference.amplitudes[keep], reference.labels[keep])
     return DeformedScatterers(deformed, len(reference), int(np.count_nonzero(~has_tissue)), expansion)
 
 
-def warm_up() -> None:
-    """Compile (or load) the kernel a deformed frame runs here, so that no frame pays for it."""
-    point = np.zeros((1, 3))
-    _moved_into_view(point, point, np.zeros(3), np.eye(3), -np.ones(3), np.ones(3))
+def warm_up(scene: Scene) -> None:
+    """Compile (or load) the kernels a deformed frame runs here, so that no frame pays for it."""
+    point, frame = np.zeros((1, 3)), Pose(np.zeros(3), np.eye(3))
+    fetch_blocks(scene, np.zeros((1, 3), np.int64), 1)
+    select_in_box(point, frame, -np.ones(3), np.ones(3))
+    _moved_into_view(point, point, frame.position_m, frame.rotation, -np.ones(3), np.ones(3))
 
 
 @numba.njit(cache=True, parallel=True)

@@ -57,7 +57,7 @@ def uniformity(simulator: Simulator, poses: list[Pose]) -> UniformityRow:
 
         def deformed(expand: bool):
             return deformed_field_of_view(
-                scene, pose, deformation.displacement_at, deformation.max_displacement_per_axis_m,
+                scene, pose, deformation.displacement_at, deformation.inflow_m,
                 expand=expand).scatterers.positions_m
 
         for name, positions in (("undeformed", fetch_field_of_view(scene, pose).positions_m),

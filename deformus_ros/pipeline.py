@@ -20,7 +20,7 @@ import numpy as np
 
 from . import imaging
 from .coupling import coupled_elements
-from .deformation import deformed_field_of_view, warm_up as deformation_warm_up
+from .deformation import ScattererCache, deformed_field_of_view, warm_up as deformation_warm_up
 from .pose import Pose, PoseError
 from .scatterers import fetch_box, fetch_field_of_view, field_of_view_box
 from .scene import PRESETS, Scene, SceneError
@@ -106,7 +106,7 @@ class Deformation:
     contact: object | None  # mechanics.ContactResult, None when nothing deformed
     displacement_at: Callable[[np.ndarray], np.ndarray] | None  # reference points -> displacement
     max_displacement_m: float  # largest |u| near the view
-    max_displacement_per_axis_m: np.ndarray  # largest |u| along each probe axis near the view
+    inflow_m: np.ndarray  # (2, 3) how far tissue moves into the view through each face (lower, upper ends)
     stage_seconds: dict[str, float] = field(default_factory=dict)
     # Largest principal strain averaged over 3 mm cubes under the contact (mesh-independent; 0.2 = 20 %)
     strain: float = 0.0
@@ -129,6 +129,7 @@ class Simulator:
         self._last_contact = None  # (pose, friction on, contact result) of the last deformed frame
         self._contact_history = None  # where the skin sticks to the probe, from the last deformed frame
         self._large_equilibrium = None  # the last neo-Hookean frame's solution: the next one starts there
+        self._scatterer_cache: ScattererCache | None = None  # reference scatterers located in the mesh
 
     def forget_contact(self) -> None:
         """Start a new sequence: no friction history, no contact solution to reuse or start from."""
@@ -141,7 +142,7 @@ class Simulator:
         seconds = {"jit_warm_up": imaging.warm_up(self.scene.probe, self.scene.acquisition, self.preset)}
         start = time.perf_counter()
         fetch_box(self.scene, Pose(np.zeros(3), np.diag([1.0, -1.0, -1.0])), np.full(3, -1e-3), np.full(3, 1e-3))
-        deformation_warm_up()
+        deformation_warm_up(self.scene)
         seconds["jit_scatterers"] = time.perf_counter() - start
         if not self.scene.skin.flat:  # a curved skin's ray search is compiled code too
             from .backprojection import back_project
@@ -181,7 +182,7 @@ class Simulator:
         effects = resolve_effects(self.scene, projection.in_contact)
         if not effects.deformation:
             self._contact_history = None  # contact lost: the skin no longer sticks anywhere
-            return Deformation(pose, projection, effects, None, None, 0.0, np.zeros(3), timer.seconds)
+            return Deformation(pose, projection, effects, None, None, 0.0, np.zeros((2, 3)), timer.seconds)
         if self._mechanics is None:
             with timer("fem_precompute"):
                 self.mechanics()
@@ -198,11 +199,10 @@ class Simulator:
         # Tissue that ends up in the view starts at most about as far away as the probe moved it.
         reach = projection.indentation_m + 2e-3
         field = contact.point_displacement_m
-        max_displacement, max_per_axis = displacement_bounds_in_box(mechanics, field, pose, lower - reach,
-                                                                    upper + reach)
+        max_displacement, inflow = displacement_bounds_in_box(mechanics, field, pose, lower, upper, reach)
 
-        def displacement(points_m):
-            return displacement_at(mechanics, field, points_m)
+        def displacement(points_m, location=None):
+            return displacement_at(mechanics, field, points_m, location)
 
         strain = 0.0
         touching = contact.surface_points_m[contact.active, :2]
@@ -212,7 +212,7 @@ class Simulator:
                     touching.min(axis=0) - STRAIN_REGION_MARGIN_M, touching.max(axis=0) + STRAIN_REGION_MARGIN_M))
         linear = "contact_neo_hookean" not in contact.stages
         friction_incomplete = contact.frictionless_nodes > MAX_FRICTIONLESS_SHARE * int(contact.active.sum())
-        return Deformation(pose, projection, effects, contact, displacement, max_displacement, max_per_axis,
+        return Deformation(pose, projection, effects, contact, displacement, max_displacement, inflow,
                            timer.seconds, strain,
                            linear and strain > self.scene.mechanics.linear_strain_limit, friction_incomplete)
 
@@ -230,8 +230,8 @@ class Simulator:
             if effects.deformation:
                 with timer("scatterers_deformed"):
                     scatterers = deformed_field_of_view(
-                        scene, pose, deformation.displacement_at, deformation.max_displacement_per_axis_m,
-                        expand=effects.fov_expansion).scatterers
+                        scene, pose, deformation.displacement_at, deformation.inflow_m,
+                        expand=effects.fov_expansion, cache=self._scatterers_located()).scatterers
             else:
                 with timer("scatterers"):
                     scatterers = fetch_field_of_view(scene, pose)
@@ -263,6 +263,13 @@ class Simulator:
             displacement_at=deformation.displacement_at, strain=deformation.strain,
             beyond_linear_limit=deformation.beyond_linear_limit,
             friction_incomplete=deformation.friction_incomplete)
+
+    def _scatterers_located(self) -> ScattererCache:
+        if self._scatterer_cache is None:
+            from .mechanics import locate_points
+            mechanics = self.mechanics()
+            self._scatterer_cache = ScattererCache(self.scene, lambda points_m: locate_points(mechanics, points_m))
+        return self._scatterer_cache
 
     def _contact(self, pose: Pose, projection, effects: Effects, timer: "_StageTimer"):
         from .mechanics import contact as contact_mechanics

@@ -76,10 +76,45 @@ def fetch_box(scene: Scene, pose: Pose, lower_probe_m, upper_probe_m, seed: int 
     if np.any(density_by_label != drawn_density):
         tissue &= thinning < density_by_label[np.maximum(labels, 0)] / drawn_density
     positions, normal_draws, labels = positions[tissue], normal_draws[tissue], labels[tissue]
-    amplitudes = normal_draws * scene.echogenicity_by_label[labels]
-    if any(m.shadowing for m in scene.materials):
-        amplitudes[acoustic_shadow(scene, positions, pose)] = 0.0
-    return ScattererSet(positions, amplitudes, labels)
+    return shadowed(scene, ScattererSet(positions, normal_draws * scene.echogenicity_by_label[labels], labels), pose)
+
+
+def fetch_blocks(scene: Scene, block_lower_cells: np.ndarray, block_cells: int,
+                 seed: int | None = None) -> tuple[ScattererSet, np.ndarray]:
+    """Every scatterer of whole blocks of block_cells^3 cells, the blocks given by their lowest cell index
+    (K x 3), within the phantom: block by block, a block's cells in x, y, z order. Not shadowed (that depends
+    on the pose). Returns the set and each block's count (K,). The same scatterers as `fetch_box` draws there:
+    a cell's scatterers depend on nothing but its index and the seed."""
+    block_lower_cells = np.ascontiguousarray(block_lower_cells, dtype=np.int64).reshape(-1, 3)
+    h = scene.scatterers.cell_size_m
+    density_by_label = scene.scatterer_density_by_label
+    drawn_density = max(scene.scatterers.density_per_m3, float(density_by_label.max()))
+    positions, normal_draws, thinning, block = _scatterers_of_blocks(
+        block_lower_cells, block_cells, h, np.uint64(scene.seed if seed is None else seed), drawn_density * h**3,
+        scene.box.lower_m, scene.box.upper_m)
+    labels = tissue_labels(scene, positions)
+    tissue = labels >= 0
+    if np.any(density_by_label != drawn_density):
+        tissue &= thinning < density_by_label[np.maximum(labels, 0)] / drawn_density
+    positions, normal_draws, labels, block = positions[tissue], normal_draws[tissue], labels[tissue], block[tissue]
+    counts = np.bincount(block, minlength=len(block_lower_cells))
+    return ScattererSet(positions, normal_draws * scene.echogenicity_by_label[labels], labels), counts
+
+
+def select_in_box(positions_m: np.ndarray, pose: Pose, lower_probe_m, upper_probe_m) -> np.ndarray:
+    """Indices, in order, of the points (phantom frame) inside an oriented box given in the frame of `pose`."""
+    return np.flatnonzero(_inside_all(np.ascontiguousarray(positions_m, dtype=float), pose.position_m,
+                                      np.ascontiguousarray(pose.rotation), np.asarray(lower_probe_m, dtype=float),
+                                      np.asarray(upper_probe_m, dtype=float)))
+
+
+def shadowed(scene: Scene, scatterers: ScattererSet, pose: Pose) -> ScattererSet:
+    """The scatterers with those in a shadowing tissue's acoustic shadow at `pose` silenced."""
+    if not any(m.shadowing for m in scene.materials):
+        return scatterers
+    amplitudes = scatterers.amplitudes.copy()
+    amplitudes[acoustic_shadow(scene, scatterers.positions_m, pose)] = 0.0
+    return ScattererSet(scatterers.positions_m, amplitudes, scatterers.labels)
 
 
 def acoustic_shadow(scene: Scene, positions_m: np.ndarray, pose: Pose) -> np.ndarray:
@@ -185,6 +220,54 @@ def inside_oriented_box(x, y, z, position, rotation, lower, upper, slack):
         if c < lower[a] - slack or c > upper[a] + slack:
             return False
     return True
+
+
+@numba.njit(cache=True, parallel=True)
+def _inside_all(points, position, rotation, lower, upper):
+    inside = np.empty(points.shape[0], dtype=np.bool_)
+    for p in numba.prange(points.shape[0]):
+        inside[p] = inside_oriented_box(points[p, 0], points[p, 1], points[p, 2], position, rotation, lower, upper,
+                                        0.0)
+    return inside
+
+
+@numba.njit(cache=True, parallel=True)
+def _scatterers_of_blocks(block_lower, block_cells, h, seed, mean_per_cell, box_lower, box_upper):
+    """Scatterers of every cell of each block (block b's cells in x, y, z order), those inside the box
+    [box_lower, box_upper]; with each one's block."""
+    per_block = block_cells * block_cells * block_cells
+    n_cells = block_lower.shape[0] * per_block
+    counts = np.zeros(n_cells, dtype=np.int64)
+    for c in numba.prange(n_cells):
+        b, local = c // per_block, c % per_block
+        i = block_lower[b, 0] + local // (block_cells * block_cells)
+        j = block_lower[b, 1] + (local // block_cells) % block_cells
+        k = block_lower[b, 2] + local % block_cells
+        counts[c] = _poisson_count(_cell_key(seed, i, j, k), mean_per_cell)
+    offsets = np.zeros(n_cells + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum(counts)
+    points = np.empty((offsets[-1], 3))
+    amplitudes = np.empty(offsets[-1])
+    thinning = np.empty(offsets[-1])
+    block = np.empty(offsets[-1], dtype=np.int64)
+    keep = np.zeros(offsets[-1], dtype=np.bool_)
+    for c in numba.prange(n_cells):
+        b, local = c // per_block, c % per_block
+        i = block_lower[b, 0] + local // (block_cells * block_cells)
+        j = block_lower[b, 1] + (local // block_cells) % block_cells
+        k = block_lower[b, 2] + local % block_cells
+        key = _cell_key(seed, i, j, k)
+        thinning_stream = _splitmix(key ^ np.uint64(0x2545F4914F6CDD1D))
+        for s in range(counts[c]):
+            x, y, z, a = _scatterer(key, s, h, i, j, k)
+            slot = offsets[c] + s
+            points[slot, 0], points[slot, 1], points[slot, 2] = x, y, z
+            amplitudes[slot] = a
+            thinning[slot] = _uniform(thinning_stream, s)
+            block[slot] = b
+            keep[slot] = (box_lower[0] <= x <= box_upper[0] and box_lower[1] <= y <= box_upper[1]
+                          and box_lower[2] <= z <= box_upper[2])
+    return points[keep], amplitudes[keep], thinning[keep], block[keep]
 
 
 @numba.njit(cache=True, parallel=True)

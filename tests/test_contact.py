@@ -162,9 +162,9 @@ def test_probe_above_the_tissue_does_no_fem_work(soft, monkeypatch):
     assert not bp.in_contact and not result.in_contact and result.stages == () and not result.problems
     u = displacement_at(mechanics, result.point_displacement_m, np.array([[0, 0, -0.01], [0, 0, 0.01]]))
     assert np.array_equal(u[0], np.zeros(3)) and np.all(np.isnan(u[1]))
-    largest, per_axis = displacement_bounds_in_box(mechanics, result.point_displacement_m, bp.pose,
-                                                   [-0.01] * 3, [0.01] * 3)
-    assert largest == 0.0 and not per_axis.any()
+    largest, inflow = displacement_bounds_in_box(mechanics, result.point_displacement_m, bp.pose,
+                                                 [-0.01] * 3, [0.01] * 3, 2e-3)
+    assert largest == 0.0 and not inflow.any()
 
 
 def test_probe_half_off_the_edge(soft):
@@ -219,11 +219,13 @@ def test_displacement_at_points_and_in_a_box(soft):
     assert np.allclose(u, field[:500], atol=1e-15)
     lumen = np.array([[0.0, 0.0, -0.012], [0.0, 5e-3, -0.0125]])
     assert np.all(np.isnan(displacement_at(mechanics, field, lumen)))
-    lower, upper = np.array([-0.02, -0.003, 0]), np.array([0.02, 0.003, 0.02])
-    largest, per_axis = displacement_bounds_in_box(mechanics, field, pose, lower, upper)
+    lower, upper, reach = np.array([-0.02, -0.003, 0]), np.array([0.02, 0.003, 0.02]), 2e-3
+    largest, inflow = displacement_bounds_in_box(mechanics, field, pose, lower, upper, reach)
     q = pose.to_probe(mechanics.points_m)
-    inside = np.all((q >= lower) & (q <= upper), axis=1)
-    assert largest == np.linalg.norm(field[inside], axis=1).max()
-    assert np.array_equal(per_axis, np.abs(field[inside] @ pose.rotation).max(axis=0))
+    near = np.all((q >= lower - reach) & (q <= upper + reach), axis=1)
+    assert largest == np.linalg.norm(field[near], axis=1).max()
     assert 0.5 * bp.indentation_m < largest <= bp.indentation_m * (1 + 1e-6)  # nothing outruns the probe
-    assert displacement_bounds_in_box(mechanics, field, pose, lower + 1, upper + 1)[0] == 0.0
+    # Tissue flows in through the face under the probe, by about the indentation, and hardly through the
+    # deep face, which it moves away from.
+    assert 0.5 * bp.indentation_m < inflow[0, 2] <= bp.indentation_m * (1 + 1e-6) and inflow[1, 2] < 0.1e-3
+    assert displacement_bounds_in_box(mechanics, field, pose, lower + 1, upper + 1, reach)[0] == 0.0

@@ -242,19 +242,45 @@ def _interpolate(element, shape_values, element_points, point_values):
 
 
 def displacement_bounds_in_box(mechanics: Mechanics, point_displacement_m: np.ndarray | None, pose: Pose,
-                               lower_probe_m, upper_probe_m) -> tuple[float, np.ndarray]:
-    """Largest |u|, and largest |u . axis| for each probe axis (lateral, elevation, beam), of the
-    finite-element points whose reference position, in the probe frame at `pose`, lies in the box
-    [lower, upper]. The per-axis bounds say how far the field of view must grow along each axis to catch
-    every scatterer that moves into it."""
+                               view_lower_probe_m, view_upper_probe_m, reach_m: float) -> tuple[float, np.ndarray]:
+    """How far the field moves tissue near a box (probe frame at `pose`), from the finite-element points
+    whose reference position lies within `reach_m` of it: the largest |u|, and the inflow through each face
+    (2 x 3: row 0 the faces at the lower end of each probe axis, lateral, elevation, beam; row 1 the upper
+    ones) -- through the lower face of axis a the largest u . e_a of the points whose elements reach beyond
+    that face, through the upper face the largest -u . e_a, never below 0.
+
+    A scatterer that ends in the box from a reference position outside a face crossed that face by at
+    least its distance to it, and its displacement is interpolated from its element's points (a convex
+    combination with linear elements), so the box grown by the inflow holds every scatterer that moves
+    into it: under a probe, tissue flows in through the face under the probe (by about the indentation),
+    hardly at all through the deep face, which it moves away from."""
     if point_displacement_m is None:
-        return 0.0, np.zeros(3)
+        return 0.0, np.zeros((2, 3))
+    lower, upper = np.asarray(view_lower_probe_m, dtype=float), np.asarray(view_upper_probe_m, dtype=float)
     q = pose.to_probe(mechanics.points_m)
-    inside = np.all((q >= np.asarray(lower_probe_m)) & (q <= np.asarray(upper_probe_m)), axis=1)
-    u = point_displacement_m[inside] @ pose.rotation
-    if not len(u):
-        return 0.0, np.zeros(3)
-    return float(np.linalg.norm(u, axis=1).max()), np.abs(u).max(axis=0)
+    near = np.all((q >= lower - reach_m) & (q <= upper + reach_m), axis=1)
+    if not near.any():
+        return 0.0, np.zeros((2, 3))
+    q, u, element_reach = q[near], point_displacement_m[near] @ pose.rotation, _element_reach(mechanics)[near]
+    beyond_lower = q < lower + element_reach[:, None]
+    beyond_upper = q > upper - element_reach[:, None]
+    inflow = np.stack([np.where(beyond_lower, u, 0.0).max(axis=0), np.where(beyond_upper, -u, 0.0).max(axis=0)])
+    return float(np.linalg.norm(u, axis=1).max()), np.maximum(inflow, 0.0)
+
+
+def _element_reach(mechanics: Mechanics) -> np.ndarray:
+    """(P,) per finite-element point, the longest edge of the elements it belongs to (cached): how far from
+    the point those elements reach."""
+    if "element_reach" not in mechanics._runtime:
+        vertices = mechanics.points_m[mechanics.element_points[:, :4]]
+        longest = np.zeros(len(vertices))
+        for a in range(4):
+            for b in range(a + 1, 4):
+                longest = np.maximum(longest, np.linalg.norm(vertices[:, a] - vertices[:, b], axis=1))
+        reach = np.zeros(len(mechanics.points_m))
+        np.maximum.at(reach, mechanics.element_points.ravel(), np.repeat(longest, mechanics.element_points.shape[1]))
+        mechanics._runtime["element_reach"] = reach
+    return mechanics._runtime["element_reach"]
 
 
 # Strain is averaged over cubes of this side, so the measure does not grow as the mesh is refined under the
