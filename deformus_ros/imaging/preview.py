@@ -20,7 +20,7 @@ from ..scene import Acquisition, Probe
 from .beamforming import beamform
 from .fast import coupled_runs, fast_iq, transmit_aperture
 from .grid import image_grid
-from .preview_kernels import bin_on_psf_strips
+from .preview_kernels import bin_on_psf_strips, path_and_weight
 from .transducer import Transducer, band_table, transducer, worker_threads
 from .transducer_kernels import elevation_factors
 
@@ -136,8 +136,8 @@ def preview_image(xd: Transducer, pos, rc, probe, acquisition, angles, elevation
     kc = 2 * np.pi * xd.fc / xd.c
     # off the imaging plane the echo travels the 3-D path, scaled and phase-shifted by the elevation
     # factor (two-way; the PSF bank holds none) and delayed by its group delay relative to the in-plane point
-    depth = np.maximum(np.hypot(pos[:, 2], pos[:, 1]), xd.small_distance)
-    weight = rc * np.exp(-2j * kc * depth)
+    depth, weight = path_and_weight(np.ascontiguousarray(pos, dtype=float), np.asarray(rc, dtype=float), kc,
+                                    xd.small_distance)
     if not coupled.all():
         weight = weight * coupling_weight(xd, pos, angles, acquisition.receive_f_number, coupled)
     if elevation:
@@ -163,13 +163,14 @@ def preview_image(xd: Transducer, pos, rc, probe, acquisition, angles, elevation
     strips = np.zeros((n_k, int(np.max(bank.strips[:, 1] - bank.strips[:, 0])), shape[1]), np.complex128)
     bin_on_psf_strips(u, v, kz, weight.astype(np.complex128), bank.strips[:, 0].copy(), strips)
     fft_shape = bank.spectra.shape[1:]
+    occupied = np.flatnonzero(np.any(strips, axis=(1, 2)))
+    # All occupied strips in one batched transform: a third cheaper than one transform per strip.
+    spectra = scipy.fft.fft2(strips[occupied].astype(np.complex64), fft_shape, axes=(1, 2), workers=worker_threads())
+    spectra *= bank.spectra[occupied]
+    convolved = scipy.fft.ifft2(spectra, axes=(1, 2), overwrite_x=True, workers=worker_threads())
     image = np.zeros((len(z), len(x)), np.complex128)
-    for k in range(n_k):
+    for k, conv in zip(occupied, convolved):
         first = int(bank.strips[k, 0])
-        if not np.any(strips[k]):
-            continue
-        spectrum = scipy.fft.fft2(strips[k].astype(np.complex64), fft_shape, workers=worker_threads())
-        conv = scipy.fft.ifft2(spectrum * bank.spectra[k], workers=worker_threads())
         # conv row i is padded row i - hz + first, image row i - 2 hz + first
         lo, hi = max(0, first - 2 * hz), min(len(z), first - 2 * hz + fft_shape[0])
         image[lo:hi] += conv[lo - first + 2 * hz: hi - first + 2 * hz, 2 * hx: 2 * hx + len(x)]

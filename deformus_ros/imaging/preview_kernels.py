@@ -1,9 +1,25 @@
-"""Numba kernel of the PSF preview model (see `preview.py`)."""
+"""Numba kernels of the PSF preview model (see `preview.py`)."""
 from __future__ import annotations
 
 import math
 
 import numba
+import numpy as np
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def path_and_weight(positions, reflectivity, kc, small_distance):
+    """Each scatterer's 3-D distance to the array's line (clamped below `small_distance`) and its echo's
+    complex weight there, reflectivity x exp(-2 i kc distance)."""
+    n = positions.shape[0]
+    depth = np.empty(n)
+    weight = np.empty(n, np.complex128)
+    for i in numba.prange(n):
+        d = max(math.hypot(positions[i, 2], positions[i, 1]), small_distance)
+        depth[i] = d
+        phase = -2.0 * kc * d
+        weight[i] = reflectivity[i] * complex(math.cos(phase), math.sin(phase))
+    return depth, weight
 
 
 @numba.njit(cache=True, nogil=True)
