@@ -23,8 +23,8 @@ import numpy as np
 
 from .mechanics.fields import PointLocation
 from .pose import Pose
-from .scatterers import (ScattererSet, fetch_blocks, fetch_box, field_of_view_box, inside_oriented_box,
-                         select_in_box, shadowed)
+from .scatterers import (ScattererSet, box_corners_phantom, fetch_blocks, fetch_box, field_of_view_box,
+                         inside_oriented_box, select_in_box, shadowed)
 from .scene import Scene
 
 EXPANSION_MARGIN_M = 0.5e-3
@@ -64,6 +64,9 @@ class ScattererCache:
         """The scatterers in an oriented box (corners in the frame of `pose`), shadowed at `pose`, and their
         location in the mesh (`locate`'s result)."""
         blocks = self._blocks_meeting(pose, np.asarray(lower_probe_m, float), np.asarray(upper_probe_m, float))
+        if not len(blocks):  # the box misses the phantom
+            empty = fetch_box(self.scene, pose, lower_probe_m, upper_probe_m, seed)
+            return empty, self.locate(empty.positions_m)
         keys = [(seed, *block) for block in blocks.tolist()]
         with self._lock:
             missing = [n for n, key in enumerate(keys) if key not in self._blocks]
@@ -75,11 +78,8 @@ class ScattererCache:
                 parts.append(self._blocks[key])
             while len(self._blocks) > max(self.max_blocks, len(keys)):
                 self._blocks.popitem(last=False)
-        positions, amplitudes, labels, element, shape_values = (
-            np.concatenate([part[f] for part in parts]) if parts else None for f in range(5))
-        if positions is None:
-            empty = fetch_box(self.scene, pose, lower_probe_m, upper_probe_m, seed)
-            return empty, self.locate(empty.positions_m)
+        positions, amplitudes, labels, element, shape_values = (np.concatenate([part[f] for part in parts])
+                                                                 for f in range(5))
         index = select_in_box(positions, pose, lower_probe_m, upper_probe_m)
         location = PointLocation(element[index], shape_values[index])
         chosen = ScattererSet(positions[index], amplitudes[index], labels[index])
@@ -89,7 +89,7 @@ class ScattererCache:
         """Lowest cells (K x 3) of the blocks, within the phantom, that the oriented box meets, in x, y, z order."""
         scene, h = self.scene, self.scene.scatterers.cell_size_m
         side = BLOCK_CELLS * h
-        corners = pose.to_phantom(np.array([[(lower, upper)[b >> a & 1][a] for a in range(3)] for b in range(8)]))
+        corners = box_corners_phantom(pose, lower, upper)
         first = np.floor(np.maximum(corners.min(axis=0), scene.box.lower_m) / side).astype(np.int64)
         last = np.floor(np.minimum(corners.max(axis=0), scene.box.upper_m) / side).astype(np.int64)
         if np.any(last < first):

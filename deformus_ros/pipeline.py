@@ -104,7 +104,8 @@ class Deformation:
     projection: object  # backprojection.BackProjection
     effects: Effects
     contact: object | None  # mechanics.ContactResult, None when nothing deformed
-    displacement_at: Callable[[np.ndarray], np.ndarray] | None  # reference points -> displacement
+    # reference points (and, optionally, their mechanics.PointLocation) -> displacement
+    displacement_at: Callable[..., np.ndarray] | None
     max_displacement_m: float  # largest |u| near the view
     inflow_m: np.ndarray  # (2, 3) how far tissue moves into the view through each face (lower, upper ends)
     stage_seconds: dict[str, float] = field(default_factory=dict)

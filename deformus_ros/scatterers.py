@@ -53,8 +53,7 @@ def fetch_box(scene: Scene, pose: Pose, lower_probe_m, upper_probe_m, seed: int 
     """
     lower = np.asarray(lower_probe_m, dtype=float)
     upper = np.asarray(upper_probe_m, dtype=float)
-    corners = np.array([[(lower, upper)[b >> a & 1][a] for a in range(3)] for b in range(8)])
-    corners_phantom = pose.to_phantom(corners)
+    corners_phantom = box_corners_phantom(pose, lower, upper)
     # Cells beyond the phantom hold no tissue: clip the search to the box.
     aabb_lower = np.maximum(corners_phantom.min(axis=0), scene.box.lower_m)
     aabb_upper = np.minimum(corners_phantom.max(axis=0), scene.box.upper_m)
@@ -63,20 +62,10 @@ def fetch_box(scene: Scene, pose: Pose, lower_probe_m, upper_probe_m, seed: int 
     h = scene.scatterers.cell_size_m
     cell_lower = np.floor(aabb_lower / h).astype(np.int64)
     cell_upper = np.floor(aabb_upper / h).astype(np.int64)
-    # Tissues of their own density: the map is drawn at the densest and thinned per tissue, each scatterer
-    # kept by its own hashed uniform (a Poisson process thinned independently is Poisson at the lower rate).
-    density_by_label = scene.scatterer_density_by_label
-    drawn_density = max(scene.scatterers.density_per_m3, float(density_by_label.max()))
     positions, normal_draws, thinning = _scatterers_in_oriented_box(
-        cell_lower, cell_upper, h, np.uint64(scene.seed if seed is None else seed),
-        drawn_density * h**3, pose.position_m, np.ascontiguousarray(pose.rotation),
-        lower, upper, scene.box.lower_m, scene.box.upper_m)
-    labels = tissue_labels(scene, positions)
-    tissue = labels >= 0  # a segmented body has air inside its box
-    if np.any(density_by_label != drawn_density):
-        tissue &= thinning < density_by_label[np.maximum(labels, 0)] / drawn_density
-    positions, normal_draws, labels = positions[tissue], normal_draws[tissue], labels[tissue]
-    return shadowed(scene, ScattererSet(positions, normal_draws * scene.echogenicity_by_label[labels], labels), pose)
+        cell_lower, cell_upper, h, _seed(scene, seed), _drawn_density(scene) * h**3, pose.position_m,
+        np.ascontiguousarray(pose.rotation), lower, upper, scene.box.lower_m, scene.box.upper_m)
+    return shadowed(scene, _tissue(scene, positions, normal_draws, thinning)[0], pose)
 
 
 def fetch_blocks(scene: Scene, block_lower_cells: np.ndarray, block_cells: int,
@@ -87,18 +76,39 @@ def fetch_blocks(scene: Scene, block_lower_cells: np.ndarray, block_cells: int,
     a cell's scatterers depend on nothing but its index and the seed."""
     block_lower_cells = np.ascontiguousarray(block_lower_cells, dtype=np.int64).reshape(-1, 3)
     h = scene.scatterers.cell_size_m
-    density_by_label = scene.scatterer_density_by_label
-    drawn_density = max(scene.scatterers.density_per_m3, float(density_by_label.max()))
     positions, normal_draws, thinning, block = _scatterers_of_blocks(
-        block_lower_cells, block_cells, h, np.uint64(scene.seed if seed is None else seed), drawn_density * h**3,
-        scene.box.lower_m, scene.box.upper_m)
+        block_lower_cells, block_cells, h, _seed(scene, seed), _drawn_density(scene) * h**3, scene.box.lower_m,
+        scene.box.upper_m)
+    scatterers, tissue = _tissue(scene, positions, normal_draws, thinning)
+    return scatterers, np.bincount(block[tissue], minlength=len(block_lower_cells))
+
+
+def box_corners_phantom(pose: Pose, lower_probe_m, upper_probe_m) -> np.ndarray:
+    """The 8 corners (8 x 3, phantom frame) of the box [lower, upper] given in the frame of `pose`."""
+    lower, upper = np.asarray(lower_probe_m, dtype=float), np.asarray(upper_probe_m, dtype=float)
+    return pose.to_phantom(np.array([[(lower, upper)[b >> a & 1][a] for a in range(3)] for b in range(8)]))
+
+
+def _seed(scene: Scene, seed: int | None) -> np.uint64:
+    return np.uint64(scene.seed if seed is None else seed)
+
+
+def _drawn_density(scene: Scene) -> float:
+    """Tissues of their own density: the map is drawn at the densest and thinned per tissue, each scatterer
+    kept by its own hashed uniform (a Poisson process thinned independently is Poisson at the lower rate)."""
+    return max(scene.scatterers.density_per_m3, float(scene.scatterer_density_by_label.max()))
+
+
+def _tissue(scene: Scene, positions, normal_draws, thinning) -> tuple[ScattererSet, np.ndarray]:
+    """The drawn scatterers that lie in tissue and survive its thinning, with their echogenicity; and which
+    of the drawn ones they are."""
     labels = tissue_labels(scene, positions)
-    tissue = labels >= 0
+    tissue = labels >= 0  # a segmented body has air inside its box
+    density_by_label, drawn_density = scene.scatterer_density_by_label, _drawn_density(scene)
     if np.any(density_by_label != drawn_density):
         tissue &= thinning < density_by_label[np.maximum(labels, 0)] / drawn_density
-    positions, normal_draws, labels, block = positions[tissue], normal_draws[tissue], labels[tissue], block[tissue]
-    counts = np.bincount(block, minlength=len(block_lower_cells))
-    return ScattererSet(positions, normal_draws * scene.echogenicity_by_label[labels], labels), counts
+    labels = labels[tissue]
+    return ScattererSet(positions[tissue], normal_draws[tissue] * scene.echogenicity_by_label[labels], labels), tissue
 
 
 def select_in_box(positions_m: np.ndarray, pose: Pose, lower_probe_m, upper_probe_m) -> np.ndarray:
@@ -222,6 +232,26 @@ def inside_oriented_box(x, y, z, position, rotation, lower, upper, slack):
     return True
 
 
+@numba.njit(cache=True, inline="always")
+def _draw_cell(seed, h, i, j, k, first_slot, count, points, amplitudes, thinning):
+    """Write cell (i, j, k)'s `count` scatterers (positions, N(0, 1) amplitudes, thinning uniforms) into the
+    slots from `first_slot` on."""
+    key = _cell_key(seed, i, j, k)
+    thinning_stream = _splitmix(key ^ np.uint64(0x2545F4914F6CDD1D))
+    for s in range(count):
+        x, y, z, a = _scatterer(key, s, h, i, j, k)
+        slot = first_slot + s
+        points[slot, 0], points[slot, 1], points[slot, 2] = x, y, z
+        amplitudes[slot] = a
+        thinning[slot] = _uniform(thinning_stream, s)
+
+
+@numba.njit(cache=True, inline="always")
+def _in_box(point, box_lower, box_upper):
+    return (box_lower[0] <= point[0] <= box_upper[0] and box_lower[1] <= point[1] <= box_upper[1]
+            and box_lower[2] <= point[2] <= box_upper[2])
+
+
 @numba.njit(cache=True, parallel=True)
 def _inside_all(points, position, rotation, lower, upper):
     inside = np.empty(points.shape[0], dtype=np.bool_)
@@ -256,17 +286,10 @@ def _scatterers_of_blocks(block_lower, block_cells, h, seed, mean_per_cell, box_
         i = block_lower[b, 0] + local // (block_cells * block_cells)
         j = block_lower[b, 1] + (local // block_cells) % block_cells
         k = block_lower[b, 2] + local % block_cells
-        key = _cell_key(seed, i, j, k)
-        thinning_stream = _splitmix(key ^ np.uint64(0x2545F4914F6CDD1D))
-        for s in range(counts[c]):
-            x, y, z, a = _scatterer(key, s, h, i, j, k)
-            slot = offsets[c] + s
-            points[slot, 0], points[slot, 1], points[slot, 2] = x, y, z
-            amplitudes[slot] = a
-            thinning[slot] = _uniform(thinning_stream, s)
+        _draw_cell(seed, h, i, j, k, offsets[c], counts[c], points, amplitudes, thinning)
+        for slot in range(offsets[c], offsets[c + 1]):
             block[slot] = b
-            keep[slot] = (box_lower[0] <= x <= box_upper[0] and box_lower[1] <= y <= box_upper[1]
-                          and box_lower[2] <= z <= box_upper[2])
+            keep[slot] = _in_box(points[slot], box_lower, box_upper)
     return points[keep], amplitudes[keep], thinning[keep], block[keep]
 
 
@@ -298,15 +321,9 @@ def _scatterers_in_oriented_box(cell_lower, cell_upper, h, seed, mean_per_cell, 
         i = cell_lower[0] + c // (ny * nz)
         j = cell_lower[1] + (c // nz) % ny
         k = cell_lower[2] + c % nz
-        key = _cell_key(seed, i, j, k)
-        thinning_stream = _splitmix(key ^ np.uint64(0x2545F4914F6CDD1D))
-        for s in range(counts[c]):
-            x, y, z, a = _scatterer(key, s, h, i, j, k)
-            slot = offsets[c] + s
-            points[slot, 0], points[slot, 1], points[slot, 2] = x, y, z
-            amplitudes[slot] = a
-            thinning[slot] = _uniform(thinning_stream, s)
+        _draw_cell(seed, h, i, j, k, offsets[c], counts[c], points, amplitudes, thinning)
+        for slot in range(offsets[c], offsets[c + 1]):
+            x, y, z = points[slot, 0], points[slot, 1], points[slot, 2]
             keep[slot] = (inside_oriented_box(x, y, z, position, rotation, lower, upper, 0.0)
-                          and box_lower[0] <= x <= box_upper[0] and box_lower[1] <= y <= box_upper[1]
-                          and box_lower[2] <= z <= box_upper[2])
+                          and _in_box(points[slot], box_lower, box_upper))
     return points[keep], amplitudes[keep], thinning[keep]
