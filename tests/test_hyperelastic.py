@@ -153,14 +153,51 @@ def test_a_deeper_frame_passes_every_check_and_a_warm_start_gives_the_same_solut
     pose = tilted_pose_mm([0, 0, -2.5], 0.0)
     bp = back_project(scene.probe, scene.box, pose)
     result, equilibrium = large_contact.solve_large_contact(mechanics, scene, pose, bp)
-    assert result.problems == [] and result.converged
-    assert result.min_det_f > 0 and result.max_penetration_m <= contact.PENETRATION_TOLERANCE_M
-    assert result.min_contact_pressure_pa >= 0 and np.all(np.isfinite(result.point_displacement_m))
+    _every_check_holds(result, mechanics)
     assert large_contact.STAGE in result.stages and "friction" not in result.stages
     linear = contact.solve_contact(mechanics, scene.probe, pose, bp, None)
     assert result.normal_force_n > linear.normal_force_n  # neo-Hookean stiffens in compression
     again, _ = large_contact.solve_large_contact(mechanics, scene, pose, bp, equilibrium)
-    assert abs(again.normal_force_n / result.normal_force_n - 1) < 1e-6
+    # Each loaded node ends within PENETRATION_TOLERANCE_M (0.1 um) of the probe, not on it exactly: at this
+    # frame's contact stiffness (about 0.5 N/mm) that alone allows 5e-5 of the force. Measured: 2e-6.
+    assert abs(again.normal_force_n / result.normal_force_n - 1) < 1e-5
+
+
+def _every_check_holds(result, mechanics):
+    """The hard-case checks (load balance and convergence are enforced inside the solver)."""
+    assert result.problems == [] and result.converged
+    assert result.min_det_f > 0 and result.max_penetration_m <= contact.PENETRATION_TOLERANCE_M
+    assert result.min_contact_pressure_pa >= 0 and np.all(np.isfinite(result.point_displacement_m))
+
+
+def test_the_papers_sequence_runs_to_its_5_mm_frame(coarse):
+    """Sec. 3.2: 30 deg tilt, 1 mm deeper each frame; the linear model refuses the last frame (det F < 0).
+    Each frame starts from the previous one's equilibrium, as in the node."""
+    scene, mechanics = coarse
+    start, forces = None, []
+    for stamped in paper_indentation_sequence(scene, frames=6):
+        pose = stamped.to_pose()
+        result, start = large_contact.solve_large_contact(mechanics, scene, pose,
+                                                          back_project(scene.probe, scene.box, pose), start)
+        _every_check_holds(result, mechanics)
+        forces.append(result.normal_force_n)
+    assert result.indentation_m > 4.9e-3
+    assert np.all(np.diff(forces) > 0)  # deeper presses harder
+
+
+def test_untilted_indentation_to_8_mm_passes_every_check(coarse):
+    """Skin pressed round the probe's 2 mm fillets, where the earlier active-set Newton stalled from 4 mm."""
+    scene, mechanics = coarse
+    start, forces = None, []
+    for depth_mm in (4.0, 8.0):
+        pose = tilted_pose_mm([0, 0, -depth_mm], 0.0)
+        result, start = large_contact.solve_large_contact(mechanics, scene, pose,
+                                                          back_project(scene.probe, scene.box, pose), start)
+        _every_check_holds(result, mechanics)
+        forces.append(result.normal_force_n)
+    linear = contact.solve_contact(mechanics, scene.probe, pose, back_project(scene.probe, scene.box, pose), None)
+    assert linear.min_det_f < 0 or linear.problems  # beyond the linear model's reach
+    assert forces[1] > 2 * forces[0]  # neo-Hookean stiffens in compression
 
 
 def test_a_probe_that_only_touches_the_skin_gets_the_unloaded_tissue(coarse):

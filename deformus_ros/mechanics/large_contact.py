@@ -1,24 +1,30 @@
 """Stage C, large strain: frictionless contact of the rigid probe with neo-Hookean tissue (`hyperelastic.py`).
 
-Newton's method on the whole mesh with a semi-smooth active set on the true surface: at every iteration each
-top-surface node of the contact tile is projected to the probe's closest point from where it is now; an
-active node is held on the tangent plane there (its normal displacement prescribed, its tangential motion
-free: no friction), a node that penetrates joins, a node whose contact force pulls leaves. The probe moves
-from where the last solution was (the previous frame of a sequence, or first contact) in steps of at most
-LOAD_STEP_M, each solved to equilibrium, so the deepest frame starts from a nearby equilibrium.
+The contact is an augmented Lagrangian on the true surface: each top-surface node of the contact tile is
+pressed by p = max(0, lambda - k g), g its signed distance to the probe's closest point from where it is now
+and lambda its multiplier. For fixed multipliers this is the minimum of an energy (the tissue's strain energy
+plus sum p^2 / 2k), found by Newton's method with a backtracking line search on that energy; the multipliers
+are then updated to p, which shrinks every loaded node's gap about PENALTY_FACTOR times, until every loaded
+node is on the probe and none is inside it within the tolerance. A node leaves contact where its pressure
+falls to zero and joins where it penetrates, with no active set to cycle: an earlier active-set Newton
+stalled where skin is pressed round the probe's fillet, whose curvature makes the tangent indefinite there.
+The probe moves from where the last solution was (the previous frame of a sequence, or first contact) in
+equal steps of at most LOAD_STEP_M, each solved to equilibrium and each starting from the last step's change
+extrapolated (a secant predictor).
 
-Each Newton step solves the tangent system restricted to the active constraints with MINRES (it may be
-indefinite far from equilibrium), preconditioned by the exact constrained solve of the *linear* stiffness
-(its factorisation and the tile's condensed compliance, both precomputed for the linear model): K_T changes
-every iteration but is never factorised (the default mesh's factorisation takes seconds). The tangent includes
-the probe's curvature at each contact node. A step is shortened until no element inverts (J > 0 at every
-quadrature point) and a merit of residual and constraint violation falls.
+Each Newton step is truncated conjugate gradients on K_T + k N N^T - p H (H: the Hessian of the distance to
+the probe, the fillet's curvature), stopped where a direction of negative curvature appears, so it is a
+descent direction even where that tangent is indefinite. It is preconditioned by the exact inverse of the
+*linear* stiffness plus the penalty (its factorisation and the tile's condensed compliance, both precomputed
+for the linear model; Woodbury): K_T changes every iteration but is never factorised (the default mesh's
+factorisation takes seconds). A step is shortened until no element inverts (J > 0 at every quadrature point)
+and the energy falls.
 
 A solution is returned only when it is converged: the residual below RESIDUAL_TOLERANCE of the contact
-force, every active node on the probe within PENETRATION_TOLERANCE_M, no node inside it, no node pulling,
-and the load balance (contact force against the support's reaction) closed to LOAD_BALANCE_TOLERANCE.
-Anything else -- too deep, an element that would invert, no convergence -- is a ContactError that says
-what and where, never a NaN.
+force, every loaded node on the probe within PENETRATION_TOLERANCE_M, no node inside it, and the load
+balance (contact force against the support's reaction) closed to LOAD_BALANCE_TOLERANCE. Anything else --
+too deep, an element that would invert, no convergence -- is a ContactError that says what and where,
+never a NaN.
 """
 from __future__ import annotations
 
@@ -27,7 +33,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
-import scipy.sparse.linalg as spla
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..backprojection import BackProjection
@@ -52,6 +57,13 @@ INTERMEDIATE_RESIDUAL_TOLERANCE, INTERMEDIATE_PENETRATION_M = 1e-4, 1e-5
 KRYLOV_TOLERANCE_RANGE = (1e-6, 1e-2)
 MAX_KRYLOV_ITERATIONS = 200
 MIN_STEP_FRACTION = 2.0 ** -10
+# The augmented Lagrangian's first penalty per node, in units of the tile's mean stiffness diagonal: each
+# multiplier update shrinks a loaded node's gap about this many times where the tissue is as stiff as there.
+PENALTY_FACTOR = 10.0
+# A multiplier update that leaves the largest gap above this fraction of the last one raises the penalty by
+# PENALTY_FACTOR (to at most PENALTY_FACTOR^4 x the stiffness diagonal).
+PENALTY_GROWTH_TRIGGER = 0.25
+MAX_MULTIPLIER_UPDATES = 30
 # Deeper than this fraction of the phantom's depth the probe's fillet would press a third of the block
 # flat: refused rather than attempted.
 MAX_INDENTATION_FRACTION = 0.4
@@ -59,10 +71,24 @@ STAGE = "contact_neo_hookean"
 
 
 @dataclass(frozen=True, eq=False)
+class _State:
+    """One Newton iterate and what is evaluated there (gradient None: an element is inverted)."""
+    u: np.ndarray
+    force: np.ndarray
+    tangent: object
+    energy: float
+    gradient: np.ndarray | None
+    pressure_n: np.ndarray
+    normal: np.ndarray
+    min_j: float
+
+
+@dataclass(frozen=True, eq=False)
 class Equilibrium:
     """A solved frame's state, the start of the next frame of a sequence."""
     pose: Pose
     displacement: np.ndarray  # (n_dofs,) over all DOFs
+    contact_force_n: np.ndarray  # (P,) each mesh point's normal contact force: the next solve's multipliers
 
 
 def solve_large_contact(mechanics: Mechanics, scene: Scene, pose: Pose, back_projection: BackProjection,
@@ -81,7 +107,8 @@ def solve_large_contact(mechanics: Mechanics, scene: Scene, pose: Pose, back_pro
     model = model_for(mechanics, scene)
     if start is None or (np.linalg.norm(start.pose.position_m - pose.position_m)
                          > back_projection.indentation_m):
-        start = Equilibrium(back_projection.reference_pose, np.zeros(model.n_dofs))
+        start = Equilibrium(back_projection.reference_pose, np.zeros(model.n_dofs),
+                            np.zeros(len(mechanics.points_m)))
     indenter = ProbeIndenter(scene.probe, pose)
     top = mechanics.top_points_m
     region = reachable_region(mechanics, indenter)
@@ -95,21 +122,55 @@ def solve_large_contact(mechanics: Mechanics, scene: Scene, pose: Pose, back_pro
             timings["contact_prepare"] = timings.get("contact_prepare", 0.0) + time.perf_counter() - clock
         clock = time.perf_counter()
         solver = _TileSolver(mechanics, model, tile)
-        u, iterations = start.displacement.copy(), 0
+        u, pressure, iterations = start.displacement.copy(), start.contact_force_n[tile.points], 0
+        increment = None  # the last load step's change; the path's steps are equal, so it predicts the next
         for step_pose, last in _pose_path(start.pose, pose, scene.probe):
-            u, used = solver.equilibrium(ProbeIndenter(scene.probe, step_pose), u, final=last)
+            guess = (u, pressure) if increment is None else solver.predicted(u, pressure, *increment)
+            solved_u, solved_pressure, used = solver.equilibrium(ProbeIndenter(scene.probe, step_pose), *guess,
+                                                                 final=last)
+            increment = solved_u - u, solved_pressure - pressure
+            u, pressure = solved_u, solved_pressure
             iterations += used
         timings[STAGE] = timings.get(STAGE, 0.0) + time.perf_counter() - clock
         field = u[mechanics.point_dofs]
         gap, _ = indenter.closest(top + field[mechanics.top_points])
         penetrating = tile.outside & (gap < -PENETRATION_TOLERANCE_M)
         if not penetrating.any():
-            result = solver.result(indenter, u, back_projection.indentation_m, iterations, gap, timings)
-            return result, Equilibrium(pose, u)
+            result = solver.result(indenter, u, pressure, back_projection.indentation_m, iterations, gap, timings)
+            contact_force = np.zeros(len(mechanics.points_m))
+            contact_force[tile.points] = pressure
+            return result, Equilibrium(pose, u, contact_force)
         lower = np.minimum(lower, top[penetrating, :2].min(axis=0) - TILE_MARGIN_M)
         upper = np.maximum(upper, top[penetrating, :2].max(axis=0) + TILE_MARGIN_M)
     raise ContactError(f"neo-Hookean contact: the skin outside the largest contact tile penetrates the probe by "
                        f"{-gap.min() * 1e3:.3g} mm")
+
+
+def _truncated_cg(hessian, rhs: np.ndarray, precondition, tolerance: float) -> np.ndarray:
+    """Preconditioned conjugate gradients on H x = rhs from x = 0, to |residual| <= tolerance |rhs|, stopped
+    early where a direction of non-positive curvature appears (Steihaug): then the iterate so far, or the
+    preconditioned rhs if that is the first direction. Every iterate lowers the quadratic model, so either is
+    a descent direction for a gradient -rhs."""
+    x = np.zeros_like(rhs)
+    residual = rhs.copy()
+    z = precondition(residual)
+    direction, rz = z.copy(), float(residual @ z)
+    stop = tolerance * np.linalg.norm(rhs)
+    for _ in range(MAX_KRYLOV_ITERATIONS):
+        hd = hessian(direction)
+        curvature = float(direction @ hd)
+        if not curvature > 0:
+            return x if x.any() else z
+        alpha = rz / curvature
+        x += alpha * direction
+        residual -= alpha * hd
+        if np.linalg.norm(residual) <= stop:
+            break
+        z = precondition(residual)
+        rz_next = float(residual @ z)
+        direction = z + (rz_next / rz) * direction
+        rz = rz_next
+    return x
 
 
 def _curvature_stiffness(indenter: ProbeIndenter, points_m: np.ndarray, force_n: np.ndarray) -> np.ndarray:
@@ -163,159 +224,163 @@ class _TileSolver:
         self.factor = mechanics.single_precision_factor()
         n = len(tile.points)
         self.compliance4 = tile.compliance.reshape(n, 3, n, 3)
-        # Converts a constraint violation (m) into a force for the line search's merit.
-        self.stiffness_scale_n_m = float(mechanics.stiffness.diagonal()[self.tile_dofs].mean())
+        stiffness_scale_n_m = float(mechanics.stiffness.diagonal()[self.tile_dofs].mean())
+        self.penalty_n_m = PENALTY_FACTOR * stiffness_scale_n_m
+        self.max_penalty_n_m = PENALTY_FACTOR ** 4 * stiffness_scale_n_m
+        # Below this residual a state counts as unloaded: the force that moves a node by a micrometre.
+        self.force_floor_n = stiffness_scale_n_m * 1e-6
 
     # ---------------------------------------------------------------------------------- one load step
-    def equilibrium(self, indenter: ProbeIndenter, u: np.ndarray, final: bool) -> tuple[np.ndarray, int]:
+    def predicted(self, u, pressure_n, u_increment, pressure_increment):
+        """The next load step's start extrapolated from the last step's change (a secant predictor), or the
+        last equilibrium itself where the extrapolation would invert an element."""
+        guess = u + u_increment
+        _, _, energy, min_j = self.model.evaluate(guess, tangent=False)
+        if not (min_j > 0 and np.isfinite(energy)):
+            return u, pressure_n
+        return guess, np.maximum(pressure_n + pressure_increment, 0.0)
+
+    def equilibrium(self, indenter: ProbeIndenter, u: np.ndarray, pressure_n: np.ndarray,
+                    final: bool) -> tuple[np.ndarray, np.ndarray, int]:
+        """The equilibrium against the probe at `indenter`, from displacement `u` (n_dofs,) and each tile
+        node's normal contact force `pressure_n` (B,) as the first multipliers. Returns the displacement,
+        the contact forces and the Newton iterations spent."""
         residual_tolerance = RESIDUAL_TOLERANCE if final else INTERMEDIATE_RESIDUAL_TOLERANCE
         penetration_tolerance = PENETRATION_TOLERANCE_M if final else INTERMEDIATE_PENETRATION_M
-        x_ref = self.tile.points_m
-        # Nodes on the probe count too: a warm start's contact.
-        active, required, normal = self._first_constraints(indenter, u, -penetration_tolerance)
-        distance = -required  # the violation the first step removes, as the merit sees it
-        multiplier = np.zeros(len(active))
-        force, tangent, _, _ = self.model.evaluate(u)
-        for iteration in range(1, MAX_NEWTON_ITERATIONS + 1):
-            if iteration > 1:
-                residual = self._project(np.where(self.free, force, 0.0), active, normal)
-                scale = max(float(np.linalg.norm(multiplier[active])), 1e-300)
-                pulling = active & (multiplier < 0)
-                off_surface = active & (np.abs(distance) > penetration_tolerance)
-                penetrating = ~active & (distance < -penetration_tolerance)
-                if (not (pulling.any() or off_surface.any() or penetrating.any())
-                        and np.linalg.norm(residual) <= residual_tolerance * scale):
-                    return u, iteration - 1
-                active = (active & ~pulling) | penetrating
-                required = -distance
-            if not active.any():
-                # Nothing holds the tissue, which carries no other load: it springs back to its stress-free
-                # state, where the probe may still overlap some nodes (a probe only touching the skin, or
-                # lifted from a deeper frame: then it does not).
-                u = np.zeros_like(u)
-                active, required, normal = self._first_constraints(indenter, u, penetration_tolerance)
-                if not active.any():
-                    return u, iteration - 1
-                distance, multiplier = -required, np.zeros(len(active))
-                force, tangent, _, _ = self.model.evaluate(u)
-            dofs = self.tile_dofs[active]
-            constrained = np.zeros(self.model.n_dofs)
-            constrained[dofs] = required[active, None] * normal[active]
-            curvature = _curvature_stiffness(indenter, x_ref[active] + u[dofs], np.maximum(multiplier[active], 0.0))
-            rhs = -self._project(np.where(self.free, force + tangent @ constrained, 0.0), active, normal)
-            tolerance = KRYLOV_TOLERANCE_RANGE[1] if iteration == 1 else float(
-                np.clip(np.linalg.norm(residual) / scale, *KRYLOV_TOLERANCE_RANGE))
-            tangential = self._krylov(tangent, curvature, rhs, active, normal, tolerance)
-            if tangential is None:  # far from equilibrium the curvature term can make the tangent indefinite
-                curvature = np.zeros_like(curvature)
-                tangential = self._krylov(tangent, curvature, rhs, active, normal, tolerance)
-            if tangential is None:
-                raise ContactError(f"neo-Hookean contact: the tangent solve did not converge in "
-                                   f"{MAX_KRYLOV_ITERATIONS} MINRES iterations")
-            step = constrained + tangential
-            merit = self._merit(force, distance, normal, active)
-            u, force, tangent, distance, normal = self._line_search(indenter, u, step, active, merit)
-            # An active node's contact force is the normal part of its internal force: the constraint takes
-            # up whatever the tissue pushes back with there. It decides which nodes pull.
-            multiplier = np.where(active, np.einsum("ij,ij->i", force[self.tile_dofs], normal), 0.0)
+        multiplier, iterations, violation = pressure_n.copy(), 0, np.inf
+        for _ in range(MAX_MULTIPLIER_UPDATES):
+            u, used = self._minimise(indenter, u, multiplier, residual_tolerance)
+            iterations += used
+            gap, _ = indenter.closest(self.tile.points_m + u[self.tile_dofs])
+            pressure_n = np.maximum(multiplier - self.penalty_n_m * gap, 0.0)
+            off_surface = (pressure_n > 0) & (np.abs(gap) > penetration_tolerance)
+            last_violation, violation = violation, max(float(np.abs(gap[pressure_n > 0]).max(initial=0.0)),
+                                                       float(-gap.min()))
+            if violation > PENALTY_GROWTH_TRIGGER * last_violation:
+                # Where the tissue under the probe is much stiffer than at the skin (a stiff inclusion close
+                # below), the gaps shrink slowly: a stiffer penalty speeds them up.
+                self.penalty_n_m = min(self.penalty_n_m * PENALTY_FACTOR, self.max_penalty_n_m)
+            if not (off_surface.any() or (gap < -penetration_tolerance).any()):
+                if not pressure_n.any() and (indenter.closest(self.tile.points_m)[0] >= -penetration_tolerance).all():
+                    u = np.zeros_like(u)  # nothing loads the tissue: its stress-free state, exactly
+                return u, pressure_n, iterations
+            multiplier = pressure_n
+        raise ContactError(f"neo-Hookean contact: the contact forces did not settle in {MAX_MULTIPLIER_UPDATES} "
+                           f"multiplier updates (gap up to {np.abs(gap[pressure_n > 0]).max(initial=0) * 1e3:.2g} "
+                           "mm at a loaded node)")
+
+    def _state(self, indenter, u, multiplier, tangent: bool):
+        """Everything Newton needs at `u` for the multipliers: internal force, tangent (or None), the
+        augmented energy, its gradient over the free DOFs, and each tile node's contact force and normal."""
+        force, matrix, energy, min_j = self.model.evaluate(u, tangent=tangent)
+        gap, normal = indenter.closest(self.tile.points_m + u[self.tile_dofs])
+        pressure_n = np.maximum(multiplier - self.penalty_n_m * gap, 0.0)
+        if not (min_j > 0 and np.isfinite(energy)):
+            return _State(u, force, matrix, np.inf, None, pressure_n, normal, min_j)
+        energy += float(pressure_n @ pressure_n) / (2 * self.penalty_n_m)
+        gradient = force.copy()
+        gradient[self.tile_dofs] -= pressure_n[:, None] * normal
+        gradient[~self.free] = 0.0
+        return _State(u, force, matrix, energy, gradient, pressure_n, normal, min_j)
+
+    def _minimise(self, indenter, u, multiplier, residual_tolerance) -> tuple[np.ndarray, int]:
+        """Newton's method with a backtracking line search on the augmented energy for fixed multipliers."""
+        state = self._state(indenter, u, multiplier, tangent=True)
+        if state.gradient is None:
+            raise ContactError(f"neo-Hookean contact: the start of a load step has an inverted element (min J "
+                               f"{state.min_j:.3g})")
+        for iteration in range(MAX_NEWTON_ITERATIONS + 1):
+            total = np.linalg.norm((state.pressure_n[:, None] * state.normal).sum(axis=0))
+            residual = float(np.linalg.norm(state.gradient))
+            if residual <= residual_tolerance * max(total, self.force_floor_n):
+                return state.u, iteration
+            if iteration == MAX_NEWTON_ITERATIONS:
+                break
+            step, precondition = self._newton_step(indenter, state, residual / max(total, self.force_floor_n))
+            accepted = self._line_search(indenter, state, step, multiplier)
+            if accepted is None:  # the truncated Newton step misled: the preconditioned gradient descends
+                accepted = self._line_search(indenter, state, -precondition(state.gradient), multiplier)
+            if accepted is None:
+                raise ContactError(f"neo-Hookean contact: no step down to {MIN_STEP_FRACTION:.2g} of the Newton "
+                                   "update or of the gradient lowers the energy without inverting an element, at a "
+                                   f"residual of {residual / max(total, self.force_floor_n):.2g} of the contact force: "
+                                   "the deformation is beyond the model's reach")
+            state = accepted
         raise ContactError(f"neo-Hookean contact did not converge in {MAX_NEWTON_ITERATIONS} Newton iterations "
-                           f"(residual {np.linalg.norm(residual) / scale:.2g} of the contact force)")
+                           f"(residual {residual / max(total, self.force_floor_n):.2g} of the contact force)")
 
-    def _first_constraints(self, indenter, u, min_overlap_m):
-        """The first active set as the linear model's: a node that overlaps the probe by more than
-        `min_overlap_m` along the beam moves along the normal of the probe's lower surface above it by that
-        overlap (a closest point from deep inside the fillet would send it sideways).
-        Returns (active, required normal displacement, normal)."""
-        overlap, normal = indenter.project(self.tile.points_m + u[self.tile_dofs])
-        active = overlap > min_overlap_m
-        return active, np.where(active, overlap, 0.0) * (normal @ indenter.beam), normal
+    def _newton_step(self, indenter, state, relative_residual: float) -> np.ndarray:
+        """The Newton step of the augmented energy by truncated conjugate gradients: a descent direction
+        even where the tangent is not positive definite (the probe's curvature term can make it so). Returned
+        with the preconditioner."""
+        loaded = state.pressure_n > 0
+        dofs, normal = self.tile_dofs[loaded], state.normal[loaded]
+        curvature = _curvature_stiffness(indenter, self.tile.points_m[loaded] + state.u[dofs], state.pressure_n[loaded])
+        node_stiffness = self.penalty_n_m * normal[:, :, None] * normal[:, None, :] - curvature
 
-    def _merit(self, force, distance, normal, active) -> float:
-        """How far a state is from the solution for the current active set: the projected residual and the
-        constraint violation (active nodes off the probe, others inside it) as forces, squared."""
-        residual = self._project(np.where(self.free, force, 0.0), active, normal)
-        violation = np.concatenate([distance[active], np.minimum(distance[~active], 0.0)])
-        return float(residual @ residual + (self.stiffness_scale_n_m * np.linalg.norm(violation)) ** 2)
+        def hessian(vector):  # K_T + k N N^T - lambda H, over the free DOFs
+            out = state.tangent @ vector
+            out[dofs] += np.einsum("iab,ib->ia", node_stiffness, vector[dofs])
+            return np.where(self.free, out, 0.0)
 
-    def _line_search(self, indenter, u, step, active, merit):
-        """The longest step in 1, 1/2, 1/4, ... that inverts no element and lowers the merit (the full step
-        is kept if nothing shorter lowers it: the active set may have changed under it)."""
-        fraction, fallback = 1.0, None
+        tolerance = float(np.clip(relative_residual, *KRYLOV_TOLERANCE_RANGE))
+        precondition = self._preconditioner(normal, loaded)
+        return _truncated_cg(hessian, -state.gradient, precondition, tolerance), precondition
+
+    def _line_search(self, indenter, state, step, multiplier):
+        """The longest step in 1, 1/2, 1/4, ... that inverts no element and lowers the augmented energy
+        enough (Armijo); where the energy's change is below its rounding, one that lowers the gradient.
+        None if there is none."""
+        slope = float(step @ state.gradient)
+        fraction = 1.0
         while fraction >= MIN_STEP_FRACTION:
-            trial = u + fraction * step
-            trial_force, tangent, energy, min_j = self.model.evaluate(trial)
-            if min_j > 0 and np.isfinite(energy):
-                distance, normal = indenter.closest(self.tile.points_m + trial[self.tile_dofs])
-                state = trial, trial_force, tangent, distance, normal
-                if self._merit(trial_force, distance, normal, active) < (1 - 1e-4 * fraction) * merit:
-                    return state
-                fallback = fallback or state
+            trial = self._state(indenter, state.u + fraction * step, multiplier, tangent=False)
+            if trial.gradient is not None:
+                change = trial.energy - state.energy
+                if change <= 1e-4 * fraction * slope or (
+                        abs(change) <= 1e-12 * abs(state.energy)
+                        and np.linalg.norm(trial.gradient) < np.linalg.norm(state.gradient)):
+                    return self._state(indenter, trial.u, multiplier, tangent=True)
             fraction /= 2
-        if fallback is not None:
-            return fallback
-        raise ContactError(f"neo-Hookean contact: any step of the Newton update down to "
-                           f"{MIN_STEP_FRACTION:.2g} of it would invert an element (min J "
-                           f"{min_j:.3g}): the deformation is beyond the model's reach")
+        return None
 
     # ---------------------------------------------------------------------------------- linear algebra
-    def _project(self, vector: np.ndarray, active: np.ndarray, normal: np.ndarray) -> np.ndarray:
-        """Remove the components along the probe normal at the active nodes (the constrained directions)."""
-        out = vector.copy()
-        dofs = self.tile_dofs[active]
-        n = normal[active]
-        out[dofs] -= np.einsum("ij,ij->i", out[dofs], n)[:, None] * n
+    def _back_solve(self, vector: np.ndarray) -> np.ndarray:
+        out = np.zeros(self.model.n_dofs)
+        out[self.free] = self.factor.solve(vector[self.free])
         return out
 
-    def _krylov(self, tangent, curvature, rhs, active, normal, tolerance) -> np.ndarray | None:
-        """Solve P (K_T - lambda H) P v = rhs for v in the constrained space with MINRES,
-        preconditioned by the exact constrained solve of the linear stiffness. `curvature` (A x 3 x 3) is
-        lambda H of each active node: its contact force times the Hessian of its distance to the probe, the
-        term that lets a node slide around the rounded fillet at Newton's rate. None: no convergence."""
-        free = self.free
-        n_active = normal[active]
-        dofs = self.tile_dofs[active]
-        index = np.flatnonzero(active)
-        # N^T C_AA N: the linear compliance of the active nodes along their normals.
-        coupling = np.einsum("ia,iajb,jb->ij", n_active, self.compliance4[index][:, :, index], n_active)
-        coupling_factor = scipy.linalg.cho_factor(coupling)
-        size = self.model.n_dofs
-
-        def back_solve(vector):
-            out = np.zeros(size)
-            out[free] = self.factor.solve(vector[free])
-            return out
+    def _preconditioner(self, normal: np.ndarray, loaded: np.ndarray):
+        """The exact inverse of the linear stiffness plus the penalty along the loaded nodes' normals
+        (Woodbury, with the tile's condensed compliance): K_T differs from it only by the tissue's
+        nonlinearity, so MINRES needs few iterations."""
+        dofs = self.tile_dofs[loaded]
+        index = np.flatnonzero(loaded)
+        # N^T C N + I / k: the loaded nodes' compliance along their normals, with the penalty's.
+        coupling = np.einsum("ia,iajb,jb->ij", normal, self.compliance4[index][:, :, index], normal)
+        coupling_factor = scipy.linalg.cho_factor(coupling + np.eye(len(index)) / self.penalty_n_m)
 
         def precondition(vector):
-            y = back_solve(self._project(vector, active, normal))
-            multiplier = scipy.linalg.cho_solve(coupling_factor, np.einsum("ij,ij->i", y[dofs], n_active))
-            load = np.zeros(size)
-            load[dofs] = multiplier[:, None] * n_active
-            return self._project(y - back_solve(load), active, normal)
-
-        def operator(vector):
-            v = self._project(np.where(free, vector, 0.0), active, normal)
-            out = tangent @ v
-            out[dofs] -= np.einsum("iab,ib->ia", curvature, v[dofs])
-            return self._project(np.where(free, out, 0.0), active, normal)
-
-        a = spla.LinearOperator((size, size), matvec=operator, dtype=float)
-        m = spla.LinearOperator((size, size), matvec=precondition, dtype=float)
-        solution, info = spla.minres(a, rhs, rtol=tolerance, maxiter=MAX_KRYLOV_ITERATIONS, M=m)
-        if info != 0 or not np.all(np.isfinite(solution)):
-            return None
-        return self._project(np.where(free, solution, 0.0), active, normal)
+            y = self._back_solve(vector)
+            if not len(index):
+                return y
+            correction = scipy.linalg.cho_solve(coupling_factor, np.einsum("ij,ij->i", y[dofs], normal))
+            load = np.zeros(self.model.n_dofs)
+            load[dofs] = correction[:, None] * normal
+            return y - self._back_solve(load)
+        return precondition
 
     # ---------------------------------------------------------------------------------- the result
-    def result(self, indenter, u, indentation_m, iterations, top_gap, timings) -> ContactResult:
+    def result(self, indenter, u, pressure_n, indentation_m, iterations, top_gap, timings) -> ContactResult:
+        """The converged state as a ContactResult: each loaded node's force p n, checked against the
+        support's reaction."""
         mechanics, tile = self.mechanics, self.tile
         force, _, _, _ = self.model.evaluate(u, tangent=False)
         x = tile.points_m + u[self.tile_dofs]
-        distance, normal = indenter.closest(x)
-        nodal = force[self.tile_dofs]
-        normal_force = np.einsum("ij,ij->i", nodal, normal)
-        active = np.abs(distance) <= PENETRATION_TOLERANCE_M
-        active &= normal_force > 0
-        forces = np.where(active[:, None], normal_force[:, None] * normal, 0.0)
+        _, normal = indenter.closest(x)
+        active = pressure_n > 0
+        normal_force = pressure_n
+        forces = normal_force[:, None] * normal
         total = forces.sum(axis=0)
         support = np.zeros(self.model.n_dofs)
         support[mechanics.fixed_dofs] = force[mechanics.fixed_dofs]
