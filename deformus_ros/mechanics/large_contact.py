@@ -35,13 +35,13 @@ import numpy as np
 import scipy.linalg
 from scipy.spatial.transform import Rotation, Slerp
 
-from ..backprojection import BackProjection
+from ..backprojection import BackProjection, back_project
 from ..pose import Pose
 from ..scene import Probe, Scene
 from .assembly import Mechanics
 from .condensation import TILE_MARGIN_M, contact_tile
 from .contact import (MAX_TILE_ATTEMPTS, PENETRATION_TOLERANCE_M, ContactError, ContactResult,
-                      ProbeIndenter, reachable_region)
+                      ProbeIndenter, reachable_region, solve_contact)
 from .fields import deformation_gradient_det
 from .hyperelastic import NeoHookean, model_for
 
@@ -54,7 +54,7 @@ LOAD_BALANCE_TOLERANCE = 1e-6  # |contact force + support reaction| / |contact f
 INTERMEDIATE_RESIDUAL_TOLERANCE, INTERMEDIATE_PENETRATION_M = 1e-4, 1e-5
 # Each tangent solve is as accurate as the Newton iterate is close (Eisenstat-Walker): loose far from the
 # solution, tight near it, so Newton keeps its rate without paying for precision it throws away.
-KRYLOV_TOLERANCE_RANGE = (1e-6, 1e-2)
+KRYLOV_TOLERANCE_RANGE = (1e-6, 0.1)
 MAX_KRYLOV_ITERATIONS = 200
 MIN_STEP_FRACTION = 2.0 ** -10
 # The augmented Lagrangian's first penalty per node, in units of the tile's mean stiffness diagonal: each
@@ -125,6 +125,8 @@ def solve_large_contact(mechanics: Mechanics, scene: Scene, pose: Pose, back_pro
         u, pressure, iterations = start.displacement.copy(), start.contact_force_n[tile.points], 0
         increment = None  # the last load step's change; the path's steps are equal, so it predicts the next
         for step_pose, last in _pose_path(start.pose, pose, scene.probe):
+            if increment is None:
+                increment = _linear_increment(mechanics, scene, tile, start.pose, step_pose)
             guess = (u, pressure) if increment is None else solver.predicted(u, pressure, *increment)
             solved_u, solved_pressure, used = solver.equilibrium(ProbeIndenter(scene.probe, step_pose), *guess,
                                                                  final=last)
@@ -144,6 +146,28 @@ def solve_large_contact(mechanics: Mechanics, scene: Scene, pose: Pose, back_pro
         upper = np.maximum(upper, top[penetrating, :2].max(axis=0) + TILE_MARGIN_M)
     raise ContactError(f"neo-Hookean contact: the skin outside the largest contact tile penetrates the probe by "
                        f"{-gap.min() * 1e3:.3g} mm")
+
+
+def _linear_increment(mechanics: Mechanics, scene: Scene, tile, from_pose: Pose, to_pose: Pose):
+    """The linear model's change of displacement (n_dofs,) and of each tile point's contact force (B,) when
+    the probe moves between two poses, frictionless: the first load step's predictor. Its active set is
+    found on the condensed tile in milliseconds, where each neo-Hookean Newton iteration takes a second.
+    None where the linear model refuses a pose (too deep for it)."""
+    states = []
+    for pose in (from_pose, to_pose):
+        projection = back_project(scene.probe, scene.skin, pose)
+        displacement, force = np.zeros(mechanics.point_dofs.max() + 1), np.zeros(len(mechanics.points_m))
+        if projection.in_contact and projection.indentation_m > 0:
+            try:
+                linear = solve_contact(mechanics, scene.probe, pose, projection, None)
+            except ContactError:
+                return None
+            # Its own checks (an inverted element, say) do not matter here: it is only a first guess, and
+            # the neo-Hookean solution is checked on its own.
+            displacement[mechanics.point_dofs] = linear.point_displacement_m
+            force[linear.tile.points] = np.linalg.norm(linear.nodal_forces_n, axis=1)
+        states.append((displacement, force[tile.points]))
+    return states[1][0] - states[0][0], states[1][1] - states[0][1]
 
 
 def _truncated_cg(hessian, rhs: np.ndarray, precondition, tolerance: float) -> np.ndarray:
