@@ -57,6 +57,9 @@ INTERMEDIATE_RESIDUAL_TOLERANCE, INTERMEDIATE_PENETRATION_M = 1e-4, 1e-5
 KRYLOV_TOLERANCE_RANGE = (1e-6, 0.1)
 MAX_KRYLOV_ITERATIONS = 200
 MIN_STEP_FRACTION = 2.0 ** -10
+# The fractions of a Newton step at which the line search's model is evaluated: fine near the start (where a
+# node touching the probe can stop a step short) and along the whole step.
+MODEL_FRACTIONS = np.unique(np.concatenate([np.geomspace(MIN_STEP_FRACTION, 1.0, 41), np.linspace(0.025, 1.0, 40)]))
 # The augmented Lagrangian's first penalty per node, in units of the tile's mean stiffness diagonal: each
 # multiplier update shrinks a loaded node's gap about this many times where the tissue is as stiff as there.
 PENALTY_FACTOR = 10.0
@@ -351,12 +354,28 @@ class _TileSolver:
         precondition = self._preconditioner(normal, loaded)
         return _truncated_cg(hessian, -state.gradient, precondition, tolerance), precondition
 
+    def _first_fraction(self, indenter, state, step, multiplier) -> float:
+        """The fraction of the step where a model of the energy is lowest: the tissue's quadratic model (its
+        force and tangent at the start) plus the contact energy evaluated exactly at each of MODEL_FRACTIONS.
+        A node that touches or leaves the probe along the step puts a kink in the energy, where Newton's
+        quadratic model fails and halving the step wastes evaluations of the whole mesh; this finds it from
+        the tile's nodes alone."""
+        linear = float(state.force @ step)  # the step is zero on the fixed DOFs
+        quadratic = float(step @ (state.tangent @ step))
+        start, motion = self.tile.points_m + state.u[self.tile_dofs], step[self.tile_dofs]
+        points = start[None] + MODEL_FRACTIONS[:, None, None] * motion[None]
+        gap, _ = indenter.closest(points.reshape(-1, 3))
+        pressure = np.maximum(multiplier[None] - self.penalty_n_m * gap.reshape(len(MODEL_FRACTIONS), -1), 0.0)
+        energy = (MODEL_FRACTIONS * linear + 0.5 * MODEL_FRACTIONS ** 2 * quadratic
+                  + (pressure ** 2).sum(axis=1) / (2 * self.penalty_n_m))
+        return float(MODEL_FRACTIONS[np.argmin(energy)])
+
     def _line_search(self, indenter, state, step, multiplier):
-        """The longest step in 1, 1/2, 1/4, ... that inverts no element and lowers the augmented energy
-        enough (Armijo); where the energy's change is below its rounding, one that lowers the gradient.
-        None if there is none."""
+        """The step from where the energy's model is lowest (`_first_fraction`), halved until it inverts no
+        element and lowers the augmented energy enough (Armijo); where the energy's change is below its
+        rounding, one that lowers the gradient. None if there is none."""
         slope = float(step @ state.gradient)
-        fraction = 1.0
+        fraction = self._first_fraction(indenter, state, step, multiplier)
         while fraction >= MIN_STEP_FRACTION:
             trial = self._state(indenter, state.u + fraction * step, multiplier, tangent=False)
             if trial.gradient is not None:
