@@ -279,7 +279,8 @@ class Simulator:
             timer.seconds["contact_reused"] = 0.0
             return last[2]
         # `auto` runs the linear model and flags a frame beyond its strain limit (see `deform`): a neo-Hookean
-        # frame costs 4-80 s, too slow to stand in for a refused or strained linear one in a live stream.
+        # frame costs 5-250 s on the default mesh, too slow to stand in for a refused or strained linear one
+        # in a live stream.
         if self.scene.mechanics.model == "neo_hookean":
             from .mechanics.large_contact import solve_large_contact
             # Frictionless (its stages list no `friction`), warm-started from the previous such frame.
