@@ -59,7 +59,8 @@ MAX_KRYLOV_ITERATIONS = 200
 MIN_STEP_FRACTION = 2.0 ** -10
 # The fractions of a Newton step at which the line search's model is evaluated: fine near the start (where a
 # node touching the probe can stop a step short) and along the whole step.
-MODEL_FRACTIONS = np.unique(np.concatenate([np.geomspace(MIN_STEP_FRACTION, 1.0, 41), np.linspace(0.025, 1.0, 40)]))
+MODEL_FRACTIONS = np.unique(np.concatenate([np.geomspace(MIN_STEP_FRACTION, 1.0, 41),
+                                            np.linspace(0.025, 1.0, 40)]))
 # The augmented Lagrangian's first penalty per node, in units of the tile's mean stiffness diagonal: each
 # multiplier update shrinks a loaded node's gap about this many times where the tissue is as stiff as there.
 PENALTY_FACTOR = 10.0
@@ -288,7 +289,8 @@ class _TileSolver:
                 # below), the gaps shrink slowly: a stiffer penalty speeds them up.
                 self.penalty_n_m = min(self.penalty_n_m * PENALTY_FACTOR, self.max_penalty_n_m)
             if not (off_surface.any() or (gap < -penetration_tolerance).any()):
-                if not pressure_n.any() and (indenter.closest(self.tile.points_m)[0] >= -penetration_tolerance).all():
+                unloaded_gap, _ = indenter.closest(self.tile.points_m)
+                if not pressure_n.any() and (unloaded_gap >= -penetration_tolerance).all():
                     u = np.zeros_like(u)  # nothing loads the tissue: its stress-free state, exactly
                 return u, pressure_n, iterations
             multiplier = pressure_n
@@ -328,21 +330,23 @@ class _TileSolver:
             if accepted is None:  # the truncated Newton step misled: the preconditioned gradient descends
                 accepted = self._line_search(indenter, state, -precondition(state.gradient), multiplier)
             if accepted is None:
-                raise ContactError(f"neo-Hookean contact: no step down to {MIN_STEP_FRACTION:.2g} of the Newton "
-                                   "update or of the gradient lowers the energy without inverting an element, at a "
-                                   f"residual of {residual / max(total, self.force_floor_n):.2g} of the contact force: "
-                                   "the deformation is beyond the model's reach")
+                raise ContactError(
+                    f"neo-Hookean contact: no step down to {MIN_STEP_FRACTION:.2g} of the Newton update or of the "
+                    "gradient lowers the energy without inverting an element, at a residual of "
+                    f"{residual / max(total, self.force_floor_n):.2g} of the contact force: the deformation is "
+                    "beyond the model's reach")
             state = accepted
         raise ContactError(f"neo-Hookean contact did not converge in {MAX_NEWTON_ITERATIONS} Newton iterations "
                            f"(residual {residual / max(total, self.force_floor_n):.2g} of the contact force)")
 
-    def _newton_step(self, indenter, state, relative_residual: float) -> np.ndarray:
+    def _newton_step(self, indenter, state, relative_residual: float):
         """The Newton step of the augmented energy by truncated conjugate gradients: a descent direction
         even where the tangent is not positive definite (the probe's curvature term can make it so). Returned
         with the preconditioner."""
         loaded = state.pressure_n > 0
         dofs, normal = self.tile_dofs[loaded], state.normal[loaded]
-        curvature = _curvature_stiffness(indenter, self.tile.points_m[loaded] + state.u[dofs], state.pressure_n[loaded])
+        curvature = _curvature_stiffness(indenter, self.tile.points_m[loaded] + state.u[dofs],
+                                         state.pressure_n[loaded])
         node_stiffness = self.penalty_n_m * normal[:, :, None] * normal[:, None, :] - curvature
 
         def hessian(vector):  # K_T + k N N^T - lambda H, over the free DOFs
@@ -422,8 +426,7 @@ class _TileSolver:
         x = tile.points_m + u[self.tile_dofs]
         _, normal = indenter.closest(x)
         active = pressure_n > 0
-        normal_force = pressure_n
-        forces = normal_force[:, None] * normal
+        forces = pressure_n[:, None] * normal
         total = forces.sum(axis=0)
         support = np.zeros(self.model.n_dofs)
         support[mechanics.fixed_dofs] = force[mechanics.fixed_dofs]
@@ -434,7 +437,7 @@ class _TileSolver:
                                f"force (tolerance {LOAD_BALANCE_TOLERANCE:g})")
         field = u[mechanics.point_dofs]
         area = tile.nodal_area_m2
-        pressure = np.where(active, normal_force / area, 0.0)
+        pressure = pressure_n / area
         min_det_f = float(deformation_gradient_det(mechanics, field).min())
         return ContactResult(
             in_contact=True, indentation_m=float(indentation_m), contact_force_n=total,
