@@ -128,16 +128,20 @@ def solve_large_contact(mechanics: Mechanics, scene: Scene, pose: Pose, back_pro
         solver = _TileSolver(mechanics, model, tile)
         u, pressure, iterations = start.displacement.copy(), start.contact_force_n[tile.points], 0
         increment = None  # the last load step's change; the path's steps are equal, so it predicts the next
+        predictor_prepare = 0.0  # condensing a tile for the linear predictor: preparation, not this stage
         for step_pose, last in _pose_path(start.pose, pose, scene.probe):
             if increment is None:
-                increment = _linear_increment(mechanics, scene, tile, start.pose, step_pose)
+                increment, condensing = _linear_increment(mechanics, scene, tile, start.pose, step_pose)
+                predictor_prepare += condensing
             guess = (u, pressure) if increment is None else solver.predicted(u, pressure, *increment)
             solved_u, solved_pressure, used = solver.equilibrium(ProbeIndenter(scene.probe, step_pose), *guess,
                                                                  final=last)
             increment = solved_u - u, solved_pressure - pressure
             u, pressure = solved_u, solved_pressure
             iterations += used
-        timings[STAGE] = timings.get(STAGE, 0.0) + time.perf_counter() - clock
+        timings[STAGE] = timings.get(STAGE, 0.0) + time.perf_counter() - clock - predictor_prepare
+        if predictor_prepare:
+            timings["contact_prepare"] = timings.get("contact_prepare", 0.0) + predictor_prepare
         field = u[mechanics.point_dofs]
         gap, _ = indenter.closest(top + field[mechanics.top_points])
         penetrating = tile.outside & (gap < -PENETRATION_TOLERANCE_M)
@@ -156,8 +160,9 @@ def _linear_increment(mechanics: Mechanics, scene: Scene, tile, from_pose: Pose,
     """The linear model's change of displacement (n_dofs,) and of each tile point's contact force (B,) when
     the probe moves between two poses, frictionless: the first load step's predictor. Its active set is
     found on the condensed tile in milliseconds, where each neo-Hookean Newton iteration takes a second.
-    None where the linear model refuses a pose (too deep for it)."""
-    states = []
+    None where the linear model refuses a pose (too deep for it). Returned with the seconds the linear
+    solves spent condensing tiles."""
+    states, prepared = [], 0.0
     for pose in (from_pose, to_pose):
         projection = back_project(scene.probe, scene.skin, pose)
         displacement, force = np.zeros(mechanics.point_dofs.max() + 1), np.zeros(len(mechanics.points_m))
@@ -165,13 +170,14 @@ def _linear_increment(mechanics: Mechanics, scene: Scene, tile, from_pose: Pose,
             try:
                 linear = solve_contact(mechanics, scene.probe, pose, projection, None)
             except ContactError:
-                return None
+                return None, prepared
             # Its own checks (an inverted element, say) do not matter here: it is only a first guess, and
             # the neo-Hookean solution is checked on its own.
+            prepared += linear.stage_seconds.get("contact_prepare", 0.0)
             displacement[mechanics.point_dofs] = linear.point_displacement_m
             force[linear.tile.points] = np.linalg.norm(linear.nodal_forces_n, axis=1)
         states.append((displacement, force[tile.points]))
-    return states[1][0] - states[0][0], states[1][1] - states[0][1]
+    return (states[1][0] - states[0][0], states[1][1] - states[0][1]), prepared
 
 
 def _truncated_cg(hessian, rhs: np.ndarray, precondition, tolerance: float) -> np.ndarray:
