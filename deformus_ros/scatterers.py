@@ -261,31 +261,38 @@ def _inside_all(points, position, rotation, lower, upper):
     return inside
 
 
+@numba.njit(cache=True)
+def _slots(counts):
+    """For cells drawing `counts` scatterers each: each cell's first slot (and the total, last), and empty
+    positions, amplitudes, thinning draws and keep flags for every slot."""
+    offsets = np.zeros(len(counts) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum(counts)
+    total = offsets[-1]
+    return (offsets, np.empty((total, 3)), np.empty(total), np.empty(total), np.zeros(total, dtype=np.bool_))
+
+
+@numba.njit(cache=True)
+def _block_cell(block_lower, block_cells, c):
+    """Cell c of the blocks' cells (each block's in x, y, z order): its block and its cell index."""
+    per_block = block_cells * block_cells * block_cells
+    b, local = c // per_block, c % per_block
+    return (b, block_lower[b, 0] + local // (block_cells * block_cells),
+            block_lower[b, 1] + (local // block_cells) % block_cells, block_lower[b, 2] + local % block_cells)
+
+
 @numba.njit(cache=True, parallel=True)
 def _scatterers_of_blocks(block_lower, block_cells, h, seed, mean_per_cell, box_lower, box_upper):
     """Scatterers of every cell of each block (block b's cells in x, y, z order), those inside the box
     [box_lower, box_upper]; with each one's block."""
-    per_block = block_cells * block_cells * block_cells
-    n_cells = block_lower.shape[0] * per_block
+    n_cells = block_lower.shape[0] * block_cells ** 3
     counts = np.zeros(n_cells, dtype=np.int64)
     for c in numba.prange(n_cells):
-        b, local = c // per_block, c % per_block
-        i = block_lower[b, 0] + local // (block_cells * block_cells)
-        j = block_lower[b, 1] + (local // block_cells) % block_cells
-        k = block_lower[b, 2] + local % block_cells
+        b, i, j, k = _block_cell(block_lower, block_cells, c)
         counts[c] = _poisson_count(_cell_key(seed, i, j, k), mean_per_cell)
-    offsets = np.zeros(n_cells + 1, dtype=np.int64)
-    offsets[1:] = np.cumsum(counts)
-    points = np.empty((offsets[-1], 3))
-    amplitudes = np.empty(offsets[-1])
-    thinning = np.empty(offsets[-1])
+    offsets, points, amplitudes, thinning, keep = _slots(counts)
     block = np.empty(offsets[-1], dtype=np.int64)
-    keep = np.zeros(offsets[-1], dtype=np.bool_)
     for c in numba.prange(n_cells):
-        b, local = c // per_block, c % per_block
-        i = block_lower[b, 0] + local // (block_cells * block_cells)
-        j = block_lower[b, 1] + (local // block_cells) % block_cells
-        k = block_lower[b, 2] + local % block_cells
+        b, i, j, k = _block_cell(block_lower, block_cells, c)
         _draw_cell(seed, h, i, j, k, offsets[c], counts[c], points, amplitudes, thinning)
         for slot in range(offsets[c], offsets[c + 1]):
             block[slot] = b
@@ -309,12 +316,7 @@ def _scatterers_in_oriented_box(cell_lower, cell_upper, h, seed, mean_per_cell, 
         if inside_oriented_box((i + 0.5) * h, (j + 0.5) * h, (k + 0.5) * h, position, rotation, lower, upper,
                                cell_slack):
             counts[c] = _poisson_count(_cell_key(seed, i, j, k), mean_per_cell)
-    offsets = np.zeros(n_cells + 1, dtype=np.int64)
-    offsets[1:] = np.cumsum(counts)
-    points = np.empty((offsets[-1], 3))
-    amplitudes = np.empty(offsets[-1])
-    thinning = np.empty(offsets[-1])
-    keep = np.zeros(offsets[-1], dtype=np.bool_)
+    offsets, points, amplitudes, thinning, keep = _slots(counts)
     for c in numba.prange(n_cells):
         if counts[c] == 0:
             continue
