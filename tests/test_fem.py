@@ -30,12 +30,12 @@ def raw_scene(scene_path):
     return raw
 
 
-def block_scene(scene_path, size_mm, depth_mm, poisson, order, level="default"):
+def block_scene(scene_path, size_mm, depth_mm, poisson, order, level="default", elements_per_patch=1):
     raw = copy.deepcopy(raw_scene(scene_path))
     raw["phantom"].update(size_x_mm=size_mm, size_y_mm=size_mm, depth_mm=depth_mm)
     raw["inclusions"] = []
     raw["materials"] = {"soft_tissue": {"youngs_modulus_kPa": 20, "poisson_ratio": poisson}}
-    raw["mesh"] = {"level": level, "element_order": order}
+    raw["mesh"] = {"level": level, "element_order": order, "elements_per_volume_patch": elements_per_patch}
     return scene_from_dict(raw)
 
 
@@ -101,12 +101,13 @@ def test_mesh_conforms_to_the_vessel_and_is_cached(scene):
 
 
 # ------------------------------------------------------------------------------------------- truth
-@pytest.mark.parametrize("order", [1, 2])
-def test_uniaxial_compression_is_exact(scene_path, order):
+@pytest.mark.parametrize("order, elements_per_patch", [(1, 1), (1, 4), (2, 1)])
+def test_uniaxial_compression_is_exact(scene_path, order, elements_per_patch):
     """Roller bottom, a rigid plate pushing the whole top down by d: u_z = -d (z + H) / H and lateral
-    expansion nu d / H exactly, so linear and quadratic elements reproduce it to solver precision."""
+    expansion nu d / H exactly, so linear (with or without volume patches) and quadratic elements reproduce
+    it to solver precision."""
     size, depth, poisson, young = 20e-3, 10e-3, 0.3, 20e3
-    scene = block_scene(scene_path, 20, 10, poisson, order, level="coarse")
+    scene = block_scene(scene_path, 20, 10, poisson, order, level="coarse", elements_per_patch=elements_per_patch)
     mechanics = fem.precompute(scene, bottom_support="roller")
     d = 1e-4
     result = contact.solve_indenter(mechanics, punch := FlatPunch(1.0, d), punch.rigid_displacement, d, None)
@@ -282,3 +283,19 @@ def test_scipy_fallback_gives_the_pardiso_numbers(scene_path, monkeypatch):
     assert np.abs(fallback_schur - pardiso_schur).max() < 1e-8 * np.abs(pardiso_schur).max()
     fallback_u = solver.Factorisation(matrix).solve(rhs)
     assert np.abs(fallback_u - pardiso_u).max() < 1e-8 * np.abs(pardiso_u).max()
+
+
+def test_volume_patches_are_small_connected_groups_of_one_material(coarse_phantom):
+    from deformus_ros.mechanics.volume_patches import _face_neighbours, volume_patches
+    _, mechanics = coarse_phantom
+    tets, labels = mechanics.mesh.tets, mechanics.mesh.labels
+    assert np.array_equal(mechanics.element_patch, np.arange(len(tets)))  # the default: each its own
+    patch = volume_patches(tets, labels, 4)
+    assert np.array_equal(patch, volume_patches(tets, labels, 4))  # a pure function of the mesh
+    sizes = np.bincount(patch)
+    assert np.median(sizes) == 4 and sizes.max() <= 8 and (sizes == 1).mean() < 0.01
+    assert np.all(labels == labels[np.argsort(patch)][np.searchsorted(np.sort(patch), patch)])  # one material
+    # Every element of a larger patch shares a face with another element of it.
+    neighbours = _face_neighbours(tets)
+    same = (neighbours >= 0) & (patch[np.maximum(neighbours, 0)] == patch[:, None])
+    assert np.all(same.any(axis=1) | (sizes[patch] == 1))

@@ -9,6 +9,7 @@ from deformus_ros.mechanics import assembly as fem
 from deformus_ros.mechanics import contact, large_contact
 from deformus_ros.mechanics.fields import averaged_principal_strain
 from deformus_ros.mechanics.hyperelastic import neo_hookean
+from deformus_ros.mechanics.volume_patches import volume_patches
 from deformus_ros.pipeline import Simulator
 from deformus_ros.pose import tilted_pose_mm
 from deformus_ros.scene import load_scene
@@ -22,7 +23,7 @@ SIDE_M = 10e-3
 pytestmark = pytest.mark.usefixtures("isolated_fem_cache")
 
 
-def cube(order=1, n=3):
+def cube(order=1, n=3, elements_per_patch=1):
     """A SIDE_M cube of tetrahedra (scikit-fem), its points and each point's DOFs."""
     from skfem import MeshTet
     mesh = MeshTet.init_tensor(*[np.linspace(0, SIDE_M, n + 1)] * 3)
@@ -31,8 +32,10 @@ def cube(order=1, n=3):
         points = np.vstack([points, mesh.p[:, mesh.edges].mean(axis=1).T])
         elements = np.hstack([elements, mesh.nvertices + mesh.t2e.T])
     point_dofs = np.arange(3 * len(points)).reshape(-1, 3)
+    patch = volume_patches(elements, np.zeros(len(elements), int), elements_per_patch)
+    assert patch.max() + 1 < len(elements) or elements_per_patch == 1  # real patches where asked for
     model = neo_hookean(points, elements, point_dofs, order, np.full(len(elements), YOUNG_PA),
-                        np.full(len(elements), POISSON))
+                        np.full(len(elements), POISSON), patch if order == 1 else None)
     return model, points, point_dofs
 
 
@@ -50,10 +53,11 @@ def solve_prescribed(model, prescribed_dofs, values, start):
     raise AssertionError("Newton did not converge")
 
 
-@pytest.mark.parametrize("order", [1, 2])
+# A homogeneous state gives every element and volume patch the same J: patches must not change it.
+@pytest.mark.parametrize("order, elements_per_patch", [(1, 1), (1, 4), (2, 1)])
 @pytest.mark.parametrize("strain", [0.2, 0.4])
-def test_uniaxial_compression_matches_the_closed_form(order, strain):
-    model, points, dofs = cube(order)
+def test_uniaxial_compression_matches_the_closed_form(order, elements_per_patch, strain):
+    model, points, dofs = cube(order, elements_per_patch=elements_per_patch)
     stretch = 1 - strain
 
     def lateral_stress(lateral):  # P_xx of F = diag(lateral, lateral, stretch): zero on the free sides
@@ -76,10 +80,10 @@ def test_uniaxial_compression_matches_the_closed_form(order, strain):
     assert abs(axial_stress) > 0.2 * YOUNG_PA * strain  # a real load, not a vacuous comparison
 
 
-@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("order, elements_per_patch", [(1, 1), (1, 4), (2, 1)])
 @pytest.mark.parametrize("shear", [0.2, 0.4])
-def test_simple_shear_matches_the_closed_form(order, shear):
-    model, points, dofs = cube(order)
+def test_simple_shear_matches_the_closed_form(order, elements_per_patch, shear):
+    model, points, dofs = cube(order, elements_per_patch=elements_per_patch)
     boundary = np.any(np.isclose(points, 0) | np.isclose(points, SIDE_M), axis=1)
     held = dofs[boundary].ravel()
     affine = np.zeros_like(points)
@@ -94,8 +98,9 @@ def test_simple_shear_matches_the_closed_form(order, shear):
     np.testing.assert_allclose(model.evaluate(u, tangent=False)[2], MU * shear ** 2 / 2 * volume, rtol=1e-10)
 
 
-def test_tangent_at_rest_is_the_linear_stiffness_and_consistent_away_from_it(scene_path):
-    scene = load_scene(scene_path, ["mesh.level=coarse"])
+@pytest.mark.parametrize("elements_per_patch", [1, 4])
+def test_tangent_at_rest_is_the_linear_stiffness_and_consistent_away_from_it(scene_path, elements_per_patch):
+    scene = load_scene(scene_path, ["mesh.level=coarse", f"mesh.elements_per_volume_patch={elements_per_patch}"])
     mechanics = fem.precompute(scene)
     from deformus_ros.mechanics.hyperelastic import model_for
     model = model_for(mechanics, scene)
@@ -109,17 +114,17 @@ def test_tangent_at_rest_is_the_linear_stiffness_and_consistent_away_from_it(sce
     assert np.linalg.norm(difference - tangent @ du) <= 1e-6 * np.linalg.norm(difference)
 
 
-def test_the_parallel_assembly_is_the_serial_one_and_repeats_bit_for_bit(scene_path):
-    # The elements are assembled in parts at once, each into its own arrays: every element exactly once.
+@pytest.mark.parametrize("elements_per_patch", [1, 4])
+def test_the_parallel_assembly_is_the_serial_one_and_repeats_bit_for_bit(scene_path, elements_per_patch):
+    # The patches are assembled in parts at once, each into its own arrays: every patch exactly once.
     from deformus_ros.mechanics.hyperelastic import _assemble_range, model_for
-    scene = load_scene(scene_path, ["mesh.level=coarse"])
+    scene = load_scene(scene_path, ["mesh.level=coarse", f"mesh.elements_per_volume_patch={elements_per_patch}"])
     model = model_for(fem.precompute(scene), scene)
     u = np.random.default_rng(1).normal(size=model.n_dofs) * 1e-4
     force, tangent, energy, min_j = model.evaluate(u)
     serial_force, serial_data = np.zeros(model.n_dofs), np.zeros(len(model.indices))
-    serial_energy, serial_min_j = _assemble_range(
-        0, len(model.element_dofs), u, model.element_dofs, model.shape_gradients, model.weights_m3,
-        model.mu_pa, model.lambda_pa, model.scatter, serial_force, serial_data, True)
+    serial_energy, serial_min_j = _assemble_range(0, len(model.patch_first) - 1, u, serial_force, serial_data,
+                                                  True, model.kernel_arguments())
     assert np.allclose(force, serial_force, rtol=0, atol=1e-12 * np.abs(serial_force).max())
     assert np.allclose(tangent.data, serial_data, rtol=0, atol=1e-12 * np.abs(serial_data).max())
     assert energy == pytest.approx(serial_energy, rel=1e-12) and min_j == serial_min_j

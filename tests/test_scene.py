@@ -84,6 +84,15 @@ def test_near_incompressible_tissue_selects_quadratic_elements(scene_path):
         load_scene(scene_path, ["materials.soft_tissue.poisson_ratio=0.499", "mesh.element_order=1"])
 
 
+def test_volume_patches_are_for_linear_tetrahedra_and_bounded(scene_path):
+    assert load_scene(scene_path).mesh.elements_per_volume_patch == 1
+    assert load_scene(scene_path, ["mesh.elements_per_volume_patch=4"]).mesh.elements_per_volume_patch == 4
+    with pytest.raises(SceneError, match="elements_per_volume_patch: got 4 with element_order 2"):
+        load_scene(scene_path, ["mesh.element_order=2", "mesh.elements_per_volume_patch=4"])
+    with pytest.raises(SceneError, match="elements_per_volume_patch"):
+        load_scene(scene_path, ["mesh.elements_per_volume_patch=0"])
+
+
 def test_check_scene_command(scene_path):
     ok = subprocess.run([sys.executable, "-m", "deformus_ros.cli", "check-scene", str(scene_path)],
                         capture_output=True, text=True)

@@ -70,19 +70,21 @@ def _accuracy(scene, mechanics) -> dict:
                 contact_area_m2=result.contact_area_m2)
 
 
-def configurations(quick: bool) -> list[tuple[str, int, int]]:
-    """(mesh level, element order, elements across the vessel wall), the last the reference the others are
-    compared with (0 across: the level's sizes only, about one element across the wall). Quadratic elements
-    bend well with one across the wall, linear ones do not (default P1 with 0 shows what the default's two
-    buy)."""
+def configurations(quick: bool) -> list[tuple[str, int, int, int]]:
+    """(mesh level, element order, elements across the vessel wall, linear elements per volume patch), the
+    last the reference the others are compared with (0 across: the level's sizes only, about one element
+    across the wall). Quadratic elements bend well with one across the wall, linear ones do not (default P1
+    with 0 shows what the default's two buy), and linear ones lock unless they share their volume change over
+    patches (default P1 with 1 a patch shows what the default's four buy)."""
     if quick:
-        return [("coarse", 1, 0), ("default", 1, 2), ("coarse", 2, 0)]
-    return [("coarse", 1, 0), ("default", 1, 0), ("default", 1, 2), ("fine", 1, 2), ("coarse", 2, 0),
-            ("default", 2, 0)]
+        return [("coarse", 1, 0, 4), ("default", 1, 2, 4), ("coarse", 2, 0, 1)]
+    return [("coarse", 1, 0, 4), ("default", 1, 0, 4), ("default", 1, 2, 1), ("default", 1, 2, 4),
+            ("fine", 1, 2, 4), ("coarse", 2, 0, 1), ("default", 2, 0, 1)]
 
 
-def _name(level: str, order: int, across: int) -> str:
-    return f"{level} P{order}" + (f", {across} across wall" if across else "")
+def _name(level: str, order: int, across: int, patch: int) -> str:
+    return (f"{level} P{order}" + (f", {across} across wall" if across else "")
+            + (f", {patch} a volume patch" if order == 1 else ""))
 
 
 def run(quick: bool = False) -> dict:
@@ -100,10 +102,11 @@ def run(quick: bool = False) -> dict:
         previous = os.environ.get("DEFORMUS_CACHE")
         os.environ["DEFORMUS_CACHE"] = cache
         try:
-            for level, order, across in configs:
-                name = _name(level, order, across)
+            for level, order, across, patch in configs:
+                name = _name(level, order, across, patch)
                 scene = load_scene(default_scene_path(), [f"mesh.level={level}", f"mesh.element_order={order}",
-                                                          f"mesh.elements_across_wall={across}"])
+                                                          f"mesh.elements_across_wall={across}",
+                                                          f"mesh.elements_per_volume_patch={patch}"])
                 assembly._MEMORY.clear()
                 start = time.perf_counter()
                 mechanics = assembly.precompute(scene)

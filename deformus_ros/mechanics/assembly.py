@@ -1,7 +1,8 @@
 """Stage A: linear elasticity of the phantom, assembled and factorised once.
 
-Quasi-static small-strain elasticity with per-element Lame parameters, assembled with scikit-fem (P1, or
-P2 for near-incompressible tissue, which P1 locks for). Bottom fixed, sides and top traction-free; void
+Quasi-static small-strain elasticity with per-element Lame parameters, assembled with scikit-fem (P1 with
+its volume change shared over small patches of elements so it does not lock, `volume_patches.py`; or P2 for
+near-incompressible tissue). Bottom fixed, sides and top traction-free; void
 tissues are not meshed. The stiffness never changes, so it is assembled once per scene and cached on disk
 by the scene's geometry hash (and in memory per process); its factorisation serves every frame's field
 recovery. Contact is condensed onto tiles of the top surface where the probe is (`condensation.py`).
@@ -23,8 +24,9 @@ from .fields import (P2_LOCAL_EDGES, averaged_principal_strain, deformation_grad
                      prepare_point_location)
 from .mesh import TetMesh, build_mesh, mesh_key
 from .solver import Factorisation
+from .volume_patches import patch_volumetric_stiffness, volume_patches
 
-FEM_FORMAT_VERSION = 3
+FEM_FORMAT_VERSION = 4
 # A recovered field is accepted at this relative residual |f - K u| / |f|. In one single-precision solve the
 # default mesh reaches 0.6-1.2e-4 along the freehand sweep, where the displacement's error is 0.3-2e-4 of its
 # largest value (at most 0.6 um: a three-hundredth of a wavelength, far below what moves speckle). The contact
@@ -43,6 +45,7 @@ class Mechanics:
     order: int  # 1 (P1) or 2 (P2)
     points_m: np.ndarray  # (P, 3) finite-element nodes: mesh vertices, then edge midpoints for P2
     element_points: np.ndarray  # (M, 4 or 10) point indices per element (vertices, then P2_LOCAL_EDGES)
+    element_patch: np.ndarray  # (M,) each element's volume patch (`volume_patches.py`; its own for P2)
     point_dofs: np.ndarray  # (P, 3) global DOF of each point's x, y, z displacement
     stiffness: sp.csr_matrix  # full K (reactions at the support need the fixed rows)
     fixed_dofs: np.ndarray
@@ -168,7 +171,8 @@ def _compile_field_kernels(mechanics: Mechanics) -> None:
 
 
 def _fem_key(scene: Scene, bottom_support: str, embed_circles_m, refine_half_extent_m) -> str:
-    options = f"{FEM_FORMAT_VERSION}-{bottom_support}-{scene.mesh.element_order}"
+    options = (f"{FEM_FORMAT_VERSION}-{bottom_support}-{scene.mesh.element_order}-"
+               f"{scene.mesh.elements_per_volume_patch}")
     digest = hashlib.sha256(options.encode()).hexdigest()[:8]
     return f"{mesh_key(scene, embed_circles_m, refine_half_extent_m)}-{digest}"
 
@@ -190,9 +194,13 @@ def _build(scene: Scene, tet_mesh: TetMesh, bottom_support: str, key: str, use_c
     lame_mu = young / (2 * (1 + poisson))
     n_quadrature = basis.X.shape[1]
 
+    patch = volume_patches(tet_mesh.tets, tet_mesh.labels, scene.mesh.elements_per_volume_patch)
+    pointwise_volume = order == 2 or scene.mesh.elements_per_volume_patch == 1
+
     @BilinearForm
     def elasticity(u, v, w):
-        return w.lame_lambda * div(u) * div(v) + 2 * w.lame_mu * ddot(sym_grad(u), sym_grad(v))
+        shear = 2 * w.lame_mu * ddot(sym_grad(u), sym_grad(v))
+        return shear + w.lame_lambda * div(u) * div(v) if pointwise_volume else shear
 
     stiffness = asm(elasticity, basis,
                     lame_lambda=np.repeat(lame_lambda[:, None], n_quadrature, axis=1),
@@ -211,13 +219,17 @@ def _build(scene: Scene, tet_mesh: TetMesh, bottom_support: str, key: str, use_c
     else:
         points, element_points, point_dofs = mesh.p.T.copy(), t.copy(), basis.nodal_dofs.T.copy()
 
+    if not pointwise_volume:
+        stiffness = (stiffness + patch_volumetric_stiffness(points, element_points, point_dofs, lame_lambda,
+                                                            patch)).tocsr()
+        seconds["assembly"] = time.perf_counter() - start
     fixed_dofs = _support_dofs(points, point_dofs, scene.box, bottom_support)
     area, load_area = _top_areas(mesh, points, order, scene.skin.on_skin(mesh.p.T))
     top = np.flatnonzero(area > 0)  # every point of a skin facet carries some of its area
     return Mechanics(key=key, mesh=tet_mesh, order=order, points_m=points, element_points=element_points,
-                     point_dofs=point_dofs, stiffness=stiffness, fixed_dofs=fixed_dofs, top_points=top,
-                     top_nodal_area_m2=area[top], top_load_area_m2=load_area[top], seconds=seconds,
-                     use_cache=use_cache)
+                     element_patch=patch, point_dofs=point_dofs, stiffness=stiffness, fixed_dofs=fixed_dofs,
+                     top_points=top, top_nodal_area_m2=area[top], top_load_area_m2=load_area[top],
+                     seconds=seconds, use_cache=use_cache)
 
 
 def _support_dofs(points, point_dofs, box, bottom_support: str) -> np.ndarray:
@@ -264,8 +276,8 @@ def _top_areas(mesh, points: np.ndarray, order: int, on_skin: np.ndarray) -> tup
 
 
 # --------------------------------------------------------------------------------------------- cache
-_ARRAYS = ("points_m", "element_points", "point_dofs", "fixed_dofs", "top_points", "top_nodal_area_m2",
-           "top_load_area_m2")
+_ARRAYS = ("points_m", "element_points", "element_patch", "point_dofs", "fixed_dofs", "top_points",
+           "top_nodal_area_m2", "top_load_area_m2")
 
 
 def _save(path, mechanics: Mechanics) -> None:

@@ -11,7 +11,14 @@ as strain grows; W -> infinity as J -> 0, so no element can be squeezed through 
 with a soft material cannot let opposite walls pass through each other).
 
 The elements are the linear model's (P1, or P2 with a 4-point rule): the same mesh, DOF numbering and
-sparsity pattern, so the linear stiffness' factorisation can precondition the tangent. `evaluate` returns
+volume patches (`volume_patches.py`). With patches, each patch's lambda term takes its volume ratio J_P (its
+deformed over its reference volume) in place of each element's J:
+
+    W_P = sum_e V_e [mu/2 (tr(F_e^T F_e) - 3) - mu ln J_e]  +  V_P lambda/2 (ln J_P)^2,
+
+which linearises to the linear model's patch-averaged volume change, so the tangent at rest is its stiffness
+and the linear stiffness' factorisation can precondition it. Elements are assembled patch by patch (an
+element is its own patch for P2, each quadrature point then keeping its own lambda term). `evaluate` returns
 the internal force, the tangent's values in a fixed CSR pattern (scattered by a precomputed map), the energy
 and the smallest J of any quadrature point.
 """
@@ -37,9 +44,16 @@ class NeoHookean:
     weights_m3: np.ndarray  # (M, Q) reference volume each quadrature point stands for
     mu_pa: np.ndarray  # (M,)
     lambda_pa: np.ndarray  # (M,)
+    patch_first: np.ndarray  # (N + 1,) patch p holds elements patch_elements[patch_first[p]:patch_first[p + 1]]
+    patch_elements: np.ndarray  # (M,)
+    patch_dof_first: np.ndarray  # (N + 1,) patch p's DOFs are patch_dofs[patch_dof_first[p]:...[p + 1]]
+    patch_dofs: np.ndarray
+    local_dofs: np.ndarray  # (M, 3 n_local) each element DOF's position in its patch's DOFs
+    patch_volume: bool  # lambda term on each patch's volume ratio (P1); False: per quadrature point (P2)
     indptr: np.ndarray  # CSR pattern of the tangent (all DOFs, fixed ones included)
     indices: np.ndarray
-    scatter: np.ndarray  # (M, (3 n_local)^2) position of each element-matrix entry in the CSR data
+    scatter_first: np.ndarray  # (N + 1,) patch p's (D_p x D_p) block goes to data[scatter[scatter_first[p]:..]]
+    scatter: np.ndarray  # position of each patch-block entry in the CSR data
 
     def evaluate(self, displacement: np.ndarray, tangent: bool = True):
         """Internal force (n_dofs,), tangent CSR (or None), strain energy (J) and min J, for a displacement
@@ -47,17 +61,23 @@ class NeoHookean:
         u = np.ascontiguousarray(displacement, dtype=float)
         data = np.zeros(len(self.indices) if tangent else 0)
         force = np.zeros(self.n_dofs)
-        energy, min_j = _assemble(u, self.element_dofs, self.shape_gradients, self.weights_m3, self.mu_pa,
-                                  self.lambda_pa, self.scatter, force, data, tangent)
+        energy, min_j = _assemble(u, self, force, data, tangent)
         matrix = (sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n_dofs, self.n_dofs))
                   if tangent else None)
         return force, matrix, energy, min_j
 
+    def kernel_arguments(self) -> tuple:
+        """The arrays `_assemble_range` reads, in its order."""
+        return (self.element_dofs, self.shape_gradients, self.weights_m3, self.mu_pa, self.lambda_pa,
+                self.patch_first, self.patch_elements, self.patch_dof_first, self.patch_dofs, self.local_dofs,
+                self.patch_volume, self.scatter_first, self.scatter)
+
 
 def neo_hookean(points_m: np.ndarray, element_points: np.ndarray, point_dofs: np.ndarray, order: int,
-                young_pa: np.ndarray, poisson: np.ndarray) -> NeoHookean:
+                young_pa: np.ndarray, poisson: np.ndarray, element_patch: np.ndarray | None = None) -> NeoHookean:
     """The model for a mesh: points (P x 3), elements (M x 4 or 10, P2 edges as `P2_LOCAL_EDGES`), each
-    point's x, y, z DOF, and per-element Young's modulus and Poisson ratio (the linear model's mu, lambda)."""
+    point's x, y, z DOF, per-element Young's modulus and Poisson ratio (the linear model's mu, lambda), and
+    each element's volume patch (None: each its own; P1 only)."""
     young, poisson = np.asarray(young_pa, dtype=float), np.asarray(poisson, dtype=float)
     vertices = points_m[element_points[:, :4]]
     jacobian = np.transpose(vertices[:, 1:] - vertices[:, :1], (0, 2, 1))
@@ -68,6 +88,8 @@ def neo_hookean(points_m: np.ndarray, element_points: np.ndarray, point_dofs: np
         gradients = grad_bary[:, None]
         weights = volume[:, None]
     else:
+        if element_patch is not None and len(np.unique(element_patch)) != len(element_patch):
+            raise ValueError("element_patch: volume patches are for linear tetrahedra (order 1)")
         rule = np.full((4, 4), _P2_RULE_B) + np.eye(4) * (_P2_RULE_A - _P2_RULE_B)
         per_point = []
         for bary in rule:
@@ -80,11 +102,17 @@ def neo_hookean(points_m: np.ndarray, element_points: np.ndarray, point_dofs: np
         weights = np.repeat(volume[:, None] / 4, 4, axis=1)
     element_dofs = point_dofs[element_points].reshape(len(element_points), -1).astype(np.int64)
     n_dofs = int(point_dofs.max()) + 1
-    indptr, indices, scatter = _pattern(element_dofs, n_dofs)
+    patch = np.arange(len(element_points)) if element_patch is None else np.asarray(element_patch, np.int64)
+    patch_elements = np.argsort(patch, kind="stable")
+    patch_first = np.searchsorted(patch[patch_elements], np.arange(patch.max() + 2))
+    patch_dof_first, patch_dofs, local_dofs = _patch_dofs(element_dofs, patch_first, patch_elements)
+    indptr, indices = _pattern_rows(patch_dof_first, patch_dofs, n_dofs)
+    scatter_first, scatter = _pattern_scatter(patch_dof_first, patch_dofs, indptr, indices)
     mu = young / (2 * (1 + poisson))
     lam = young * poisson / ((1 + poisson) * (1 - 2 * poisson))
     return NeoHookean(n_dofs, element_dofs, np.ascontiguousarray(gradients), np.ascontiguousarray(weights),
-                      mu, lam, indptr, indices, scatter)
+                      mu, lam, patch_first, patch_elements, patch_dof_first, patch_dofs, local_dofs,
+                      order == 1, indptr, indices, scatter_first, scatter)
 
 
 def model_for(mechanics, scene) -> NeoHookean:
@@ -93,36 +121,68 @@ def model_for(mechanics, scene) -> NeoHookean:
         labels = mechanics.mesh.labels
         young = np.array([m.youngs_modulus_pa for m in scene.materials])[labels]
         poisson = np.array([m.poisson_ratio for m in scene.materials])[labels]
-        mechanics._runtime["neo_hookean"] = neo_hookean(mechanics.points_m, mechanics.element_points,
-                                                        mechanics.point_dofs, mechanics.order, young, poisson)
+        mechanics._runtime["neo_hookean"] = neo_hookean(
+            mechanics.points_m, mechanics.element_points, mechanics.point_dofs, mechanics.order, young, poisson,
+            mechanics.element_patch if mechanics.order == 1 else None)
     return mechanics._runtime["neo_hookean"]
 
 
-def _pattern(element_dofs: np.ndarray, n_dofs: int):
-    """CSR pattern of the assembled matrix (each row's columns sorted) and, per element entry (a, b), its
-    index in the CSR data."""
-    flat = element_dofs.ravel()
-    order = np.argsort(flat, kind="stable")
-    elements_of = order // element_dofs.shape[1]  # the elements holding each DOF, DOF by DOF
-    first = np.searchsorted(flat[order], np.arange(n_dofs + 1))
-    indptr, indices = _pattern_rows(element_dofs, elements_of, first, n_dofs)
-    return indptr, indices, _pattern_scatter(element_dofs, indptr, indices)
+@numba.njit(cache=True)
+def _patch_dofs(element_dofs, patch_first, patch_elements):
+    # Each patch's DOFs in order of first appearance, and where each element's DOFs sit among them.
+    n_elements, n_local = element_dofs.shape
+    n_patches = len(patch_first) - 1
+    dof_first = np.zeros(n_patches + 1, dtype=np.int64)
+    dofs = np.empty(n_elements * n_local, dtype=np.int64)
+    local = np.empty((n_elements, n_local), dtype=np.int64)
+    for p in range(n_patches):
+        start, count = dof_first[p], 0
+        for slot in range(patch_first[p], patch_first[p + 1]):
+            e = patch_elements[slot]
+            for a in range(n_local):
+                d = element_dofs[e, a]
+                position = -1
+                for k in range(count):
+                    if dofs[start + k] == d:
+                        position = k
+                        break
+                if position < 0:
+                    position = count
+                    dofs[start + count] = d
+                    count += 1
+                local[e, a] = position
+        dof_first[p + 1] = start + count
+    return dof_first, dofs[:dof_first[-1]].copy(), local
 
 
 @numba.njit(cache=True)
-def _pattern_rows(element_dofs, elements_of, first, n_dofs):
-    # Row r's columns: every DOF of every element holding r, once each (a marker per column), sorted.
-    n_local = element_dofs.shape[1]
+def _pattern_rows(dof_first, dofs, n_dofs):
+    # Row r's columns: every DOF of every patch holding r, once each (a marker per column), sorted.
+    n_patches = len(dof_first) - 1
+    holding_count = np.zeros(n_dofs + 1, dtype=np.int64)
+    for d in dofs:
+        holding_count[d + 1] += 1
+    holding_first = np.cumsum(holding_count)
+    holding = np.empty(len(dofs), dtype=np.int64)
+    filled = holding_first[:-1].copy()
+    for p in range(n_patches):
+        for slot in range(dof_first[p], dof_first[p + 1]):
+            holding[filled[dofs[slot]]] = p
+            filled[dofs[slot]] += 1
     marker = np.full(n_dofs, -1, dtype=np.int64)
     indptr = np.zeros(n_dofs + 1, dtype=np.int64)
-    columns = np.empty(first[-1] * n_local, dtype=np.int32)  # enough: each row sees its elements' DOFs
+    capacity = 0
+    for p in range(n_patches):
+        size = dof_first[p + 1] - dof_first[p]
+        capacity += size * size
+    columns = np.empty(capacity, dtype=np.int32)
     for r in range(n_dofs):
         start = indptr[r]
         count = 0
-        for slot in range(first[r], first[r + 1]):
-            e = elements_of[slot]
-            for b in range(n_local):
-                c = element_dofs[e, b]
+        for slot in range(holding_first[r], holding_first[r + 1]):
+            p = holding[slot]
+            for k in range(dof_first[p], dof_first[p + 1]):
+                c = dofs[k]
                 if marker[c] != r:
                     marker[c] = r
                     columns[start + count] = c
@@ -133,36 +193,43 @@ def _pattern_rows(element_dofs, elements_of, first, n_dofs):
 
 
 @numba.njit(cache=True)
-def _pattern_scatter(element_dofs, indptr, indices):
-    n_elements, n_local = element_dofs.shape
-    scatter = np.empty((n_elements, n_local * n_local), dtype=np.int64)
-    for e in range(n_elements):
-        for a in range(n_local):
-            r = element_dofs[e, a]
-            lo = indptr[r]
-            row = indices[lo:indptr[r + 1]]
-            for b in range(n_local):
-                scatter[e, a * n_local + b] = lo + np.searchsorted(row, element_dofs[e, b])
-    return scatter
+def _pattern_scatter(dof_first, dofs, indptr, indices):
+    n_patches = len(dof_first) - 1
+    scatter_first = np.zeros(n_patches + 1, dtype=np.int64)
+    for p in range(n_patches):
+        size = dof_first[p + 1] - dof_first[p]
+        scatter_first[p + 1] = scatter_first[p] + size * size
+    scatter = np.empty(scatter_first[-1], dtype=np.int32)
+    for p in range(n_patches):
+        lo, size = dof_first[p], dof_first[p + 1] - dof_first[p]
+        for a in range(size):
+            r = dofs[lo + a]
+            row = indices[indptr[r]:indptr[r + 1]]
+            for b in range(size):
+                scatter[scatter_first[p] + a * size + b] = indptr[r] + np.searchsorted(row, dofs[lo + b])
+    return scatter_first, scatter
 
 
-# The elements are assembled in this many contiguous parts at once, each into its own force and matrix
+# The patches are assembled in this many contiguous parts at once, each into its own force and matrix
 # values, summed in part order: a fixed count, so the sums are the same on any machine and thread count.
 ASSEMBLY_PARTS = 2
 
 
+def _assemble(u, model: NeoHookean, force, data, tangent):
+    n_patches = len(model.patch_first) - 1
+    bounds = np.linspace(0, n_patches, ASSEMBLY_PARTS + 1).astype(np.int64)
+    return _assemble_parts(u, bounds, force, data, tangent, model.kernel_arguments())
+
+
 @numba.njit(cache=True, parallel=True)
-def _assemble(u, element_dofs, gradients, weights, mu, lam, scatter, force, data, tangent):
-    n_elements = gradients.shape[0]
-    bounds = np.linspace(0, n_elements, ASSEMBLY_PARTS + 1).astype(np.int64)
+def _assemble_parts(u, bounds, force, data, tangent, arrays):
     part_force = np.zeros((ASSEMBLY_PARTS, len(force)))
     part_data = np.zeros((ASSEMBLY_PARTS, len(data)))
     part_energy = np.zeros(ASSEMBLY_PARTS)
     part_min_j = np.full(ASSEMBLY_PARTS, np.inf)
     for part in numba.prange(ASSEMBLY_PARTS):
         part_energy[part], part_min_j[part] = _assemble_range(
-            bounds[part], bounds[part + 1], u, element_dofs, gradients, weights, mu, lam, scatter,
-            part_force[part], part_data[part], tangent)
+            bounds[part], bounds[part + 1], u, part_force[part], part_data[part], tangent, arrays)
     for part in range(ASSEMBLY_PARTS):
         force += part_force[part]
         data += part_data[part]
@@ -170,63 +237,121 @@ def _assemble(u, element_dofs, gradients, weights, mu, lam, scatter, force, data
 
 
 @numba.njit(cache=True)
-def _assemble_range(first, last, u, element_dofs, gradients, weights, mu, lam, scatter, force, data, tangent):
+def _assemble_range(first, last, u, force, data, tangent, arrays):
+    (element_dofs, gradients, weights, mu, lam, patch_first, patch_elements, patch_dof_first, patch_dofs,
+     local_dofs, patch_volume, scatter_first, scatter) = arrays
     n_quadrature, n_local = gradients.shape[1], gradients.shape[2]
+    largest = 0
+    for p in range(first, last):
+        largest = max(largest, patch_dof_first[p + 1] - patch_dof_first[p])
+    block_force = np.empty(largest)
+    block = np.empty((largest, largest))
+    volume_block = np.empty((largest, largest))  # sum_q w J (h_ai h_bk - h_ak h_bi), the d s / d u of a patch
+    volume_gradient = np.empty(largest)  # s = sum_q w J h: d (deformed volume) / d u
     energy, min_j = 0.0, np.inf
     f = np.empty((3, 3))
     finv = np.empty((3, 3))
     h = np.empty((n_local, 3))
-    for e in range(first, last):
-        for q in range(n_quadrature):
-            g = gradients[e, q]
-            for i in range(3):
-                for jj in range(3):
-                    s = 1.0 if i == jj else 0.0
-                    for a in range(n_local):
-                        s += u[element_dofs[e, 3 * a + i]] * g[a, jj]
-                    f[i, jj] = s
-            det = (f[0, 0] * (f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1])
-                   - f[0, 1] * (f[1, 0] * f[2, 2] - f[1, 2] * f[2, 0])
-                   + f[0, 2] * (f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0]))
-            min_j = min(min_j, det)
-            if not det > 0.0:
-                energy = np.inf
-                continue
-            finv[0, 0] = (f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1]) / det
-            finv[0, 1] = (f[0, 2] * f[2, 1] - f[0, 1] * f[2, 2]) / det
-            finv[0, 2] = (f[0, 1] * f[1, 2] - f[0, 2] * f[1, 1]) / det
-            finv[1, 0] = (f[1, 2] * f[2, 0] - f[1, 0] * f[2, 2]) / det
-            finv[1, 1] = (f[0, 0] * f[2, 2] - f[0, 2] * f[2, 0]) / det
-            finv[1, 2] = (f[0, 2] * f[1, 0] - f[0, 0] * f[1, 2]) / det
-            finv[2, 0] = (f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0]) / det
-            finv[2, 1] = (f[0, 1] * f[2, 0] - f[0, 0] * f[2, 1]) / det
-            finv[2, 2] = (f[0, 0] * f[1, 1] - f[0, 1] * f[1, 0]) / det
-            log_j = np.log(det)
-            w, m_e, l_e = weights[e, q], mu[e], lam[e]
-            trace_c = 0.0
-            for i in range(3):
-                for jj in range(3):
-                    trace_c += f[i, jj] * f[i, jj]
-            energy += w * (0.5 * m_e * (trace_c - 3.0) - m_e * log_j + 0.5 * l_e * log_j * log_j)
-            # h_a = F^-T grad N_a: the spatial gradient of N_a; it carries every F^-T term of P and the tangent.
-            for a in range(n_local):
+    for p in range(first, last):
+        size = patch_dof_first[p + 1] - patch_dof_first[p]
+        block_force[:size] = 0.0
+        block[:size, :size] = 0.0
+        volume_block[:size, :size] = 0.0
+        volume_gradient[:size] = 0.0
+        reference_volume, deformed_volume, inverted = 0.0, 0.0, False
+        for slot in range(patch_first[p], patch_first[p + 1]):
+            e = patch_elements[slot]
+            local = local_dofs[e]
+            m_e, l_e = mu[e], lam[e]
+            for q in range(n_quadrature):
+                g = gradients[e, q]
                 for i in range(3):
-                    h[a, i] = finv[0, i] * g[a, 0] + finv[1, i] * g[a, 1] + finv[2, i] * g[a, 2]
-            for a in range(n_local):
+                    for jj in range(3):
+                        s = 1.0 if i == jj else 0.0
+                        for a in range(n_local):
+                            s += u[element_dofs[e, 3 * a + i]] * g[a, jj]
+                        f[i, jj] = s
+                det = (f[0, 0] * (f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1])
+                       - f[0, 1] * (f[1, 0] * f[2, 2] - f[1, 2] * f[2, 0])
+                       + f[0, 2] * (f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0]))
+                min_j = min(min_j, det)
+                if not det > 0.0:
+                    inverted = True
+                    continue
+                finv[0, 0] = (f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1]) / det
+                finv[0, 1] = (f[0, 2] * f[2, 1] - f[0, 1] * f[2, 2]) / det
+                finv[0, 2] = (f[0, 1] * f[1, 2] - f[0, 2] * f[1, 1]) / det
+                finv[1, 0] = (f[1, 2] * f[2, 0] - f[1, 0] * f[2, 2]) / det
+                finv[1, 1] = (f[0, 0] * f[2, 2] - f[0, 2] * f[2, 0]) / det
+                finv[1, 2] = (f[0, 2] * f[1, 0] - f[0, 0] * f[1, 2]) / det
+                finv[2, 0] = (f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0]) / det
+                finv[2, 1] = (f[0, 1] * f[2, 0] - f[0, 0] * f[2, 1]) / det
+                finv[2, 2] = (f[0, 0] * f[1, 1] - f[0, 1] * f[1, 0]) / det
+                log_j = np.log(det)
+                w = weights[e, q]
+                trace_c = 0.0
                 for i in range(3):
-                    fg = f[i, 0] * g[a, 0] + f[i, 1] * g[a, 1] + f[i, 2] * g[a, 2]
-                    force[element_dofs[e, 3 * a + i]] += w * (m_e * fg + (l_e * log_j - m_e) * h[a, i])
-            if not tangent:
-                continue
-            c_geo = m_e - l_e * log_j
-            row = 3 * n_local
-            for a in range(n_local):
-                for b in range(n_local):
-                    gg = g[a, 0] * g[b, 0] + g[a, 1] * g[b, 1] + g[a, 2] * g[b, 2]
+                    for jj in range(3):
+                        trace_c += f[i, jj] * f[i, jj]
+                energy += w * (0.5 * m_e * (trace_c - 3.0) - m_e * log_j)
+                # Where the lambda term is the quadrature point's own, it is added here with the mu terms
+                # (coefficient l_e); where it is the patch's, the point adds to the patch's volume terms.
+                l_point = 0.0 if patch_volume else l_e
+                energy += w * 0.5 * l_point * log_j * log_j
+                # h_a = F^-T grad N_a: the spatial gradient of N_a; it carries every F^-T term of P and the tangent.
+                for a in range(n_local):
                     for i in range(3):
-                        for k in range(3):
-                            value = c_geo * h[b, i] * h[a, k] + l_e * h[a, i] * h[b, k]
-                            if i == k:
-                                value += m_e * gg
-                            data[scatter[e, (3 * a + i) * row + 3 * b + k]] += w * value
+                        h[a, i] = finv[0, i] * g[a, 0] + finv[1, i] * g[a, 1] + finv[2, i] * g[a, 2]
+                for a in range(n_local):
+                    for i in range(3):
+                        fg = f[i, 0] * g[a, 0] + f[i, 1] * g[a, 1] + f[i, 2] * g[a, 2]
+                        block_force[local[3 * a + i]] += w * (m_e * fg + (l_point * log_j - m_e) * h[a, i])
+                if patch_volume:
+                    reference_volume += w
+                    deformed_volume += w * det
+                    for a in range(n_local):
+                        for i in range(3):
+                            volume_gradient[local[3 * a + i]] += w * det * h[a, i]
+                if not tangent:
+                    continue
+                c_geo = m_e - l_point * log_j
+                for a in range(n_local):
+                    for b in range(n_local):
+                        gg = g[a, 0] * g[b, 0] + g[a, 1] * g[b, 1] + g[a, 2] * g[b, 2]
+                        for i in range(3):
+                            ra = local[3 * a + i]
+                            for k in range(3):
+                                rb = local[3 * b + k]
+                                value = c_geo * h[b, i] * h[a, k] + l_point * h[a, i] * h[b, k]
+                                if i == k:
+                                    value += m_e * gg
+                                block[ra, rb] += w * value
+                                if patch_volume:
+                                    volume_block[ra, rb] += w * det * (h[a, i] * h[b, k] - h[a, k] * h[b, i])
+        if inverted:
+            energy = np.inf
+            continue
+        if patch_volume:
+            # W = V lambda/2 (ln J_P)^2 with J_P = deformed / reference volume, d(deformed volume)/du = s.
+            l_p = lam[patch_elements[patch_first[p]]]
+            ratio = deformed_volume / reference_volume
+            log_ratio = np.log(ratio)
+            energy += reference_volume * 0.5 * l_p * log_ratio * log_ratio
+            coefficient = l_p * log_ratio / ratio
+            for a in range(size):
+                block_force[a] += coefficient * volume_gradient[a]
+            if tangent:
+                outer = l_p * (1.0 - log_ratio) / (ratio * ratio * reference_volume)
+                for a in range(size):
+                    for b in range(size):
+                        block[a, b] += outer * volume_gradient[a] * volume_gradient[b] + (
+                            coefficient * volume_block[a, b])
+        lo = patch_dof_first[p]
+        for a in range(size):
+            force[patch_dofs[lo + a]] += block_force[a]
+        if tangent:
+            at = scatter_first[p]
+            for a in range(size):
+                for b in range(size):
+                    data[scatter[at + a * size + b]] += block[a, b]
     return energy, min_j

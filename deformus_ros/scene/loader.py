@@ -230,8 +230,15 @@ def scene_from_dict(raw: dict, source: str = "<dict>") -> Scene:
     # Linear tetrahedra need two across a thin wall to bend it (one gives a lumen squeezed 20 % too little);
     # one quadratic element bends it as well as finer ones do, and the coarse level trades accuracy for speed.
     across = 2 if order == 1 and level != "coarse" else 0
+    # Four linear tetrahedra a volume patch come within 1-2 % in force of a converged solution on the default
+    # mesh (one: 6 % too stiff), but not yet by default: README, "Volume patches", says what they still break.
+    patch = me.get("elements_per_volume_patch", "int", 1, lambda v: 1 <= v <= 16,
+                   "an integer in [1, 16] (1: each element its own volume)")
+    if order == 2 and patch != 1:
+        raise SceneError(f"{source}: mesh.elements_per_volume_patch: got {patch} with element_order 2, expected 1: "
+                         "volume patches are for linear tetrahedra")
     mesh = MeshSettings(level, order, me.get("elements_across_wall", "int", across, lambda v: 0 <= v <= 8,
-                                             "an integer in [0, 8] (0: the level's sizes only)"))
+                                             "an integer in [0, 8] (0: the level's sizes only)"), patch)
     me.done()
     if mesh.element_order == 1 and stiffest_nu >= 0.49:
         raise SceneError(f"{source}: mesh.element_order: got 1 with Poisson ratio {stiffest_nu}, expected 2: "

@@ -176,6 +176,9 @@ class MeshSettings:
     # depends on the order and level (2 for linear tetrahedra at the default and fine levels, which bend too
     # stiffly with one; 0 for quadratic ones and the coarse level).
     elements_across_wall: int
+    # Linear tetrahedra share their volume change over patches of this many (`mechanics/volume_patches.py`),
+    # so nearly incompressible tissue does not lock them; 1: each its own (plain P1). Quadratic ones: 1.
+    elements_per_volume_patch: int = 1
 
 
 @dataclass(frozen=True)
