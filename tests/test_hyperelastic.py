@@ -158,7 +158,7 @@ def test_a_deeper_frame_passes_every_check_and_a_warm_start_gives_the_same_solut
     pose = tilted_pose_mm([0, 0, -2.5], 0.0)
     bp = back_project(scene.probe, scene.box, pose)
     result, equilibrium = large_contact.solve_large_contact(mechanics, scene, pose, bp)
-    _every_check_holds(result, mechanics)
+    _every_check_holds(result, mechanics, scene, pose)
     assert large_contact.STAGE in result.stages and "friction" not in result.stages
     linear = contact.solve_contact(mechanics, scene.probe, pose, bp, None)
     assert result.normal_force_n > linear.normal_force_n  # neo-Hookean stiffens in compression
@@ -168,11 +168,25 @@ def test_a_deeper_frame_passes_every_check_and_a_warm_start_gives_the_same_solut
     assert abs(again.normal_force_n / result.normal_force_n - 1) < 1e-5
 
 
-def _every_check_holds(result, mechanics):
-    """The hard-case checks (load balance and convergence are enforced inside the solver)."""
+def _every_check_holds(result, mechanics, scene, pose):
+    """The hard-case checks (load balance and convergence are enforced inside the solver), and the skin
+    between the nodes out of the probe too: every skin facet's centroid, found here from the mesh's own
+    boundary, outside the probe but for the depth a flat facet with its corners on the fillet cannot avoid."""
     assert result.problems == [] and result.converged
     assert result.min_det_f > 0 and result.max_penetration_m <= contact.PENETRATION_TOLERANCE_M
     assert result.min_contact_pressure_pa >= 0 and np.all(np.isfinite(result.point_displacement_m))
+    tets = mechanics.mesh.tets
+    faces = np.sort(np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 2, 3]], tets[:, [0, 1, 3]], tets[:, [0, 1, 2]]]),
+                    axis=1)
+    faces, count = np.unique(faces, axis=0, return_counts=True)
+    skin = faces[(count == 1) & np.all(mechanics.points_m[faces, 2] > -1e-9, axis=1)]
+    corners = mechanics.points_m[skin]
+    offsets = corners - corners.mean(axis=1, keepdims=True)
+    unavoidable = np.linalg.eigvalsh(np.einsum("fia,fib->fab", offsets, offsets) / 3)[:, -1] / (
+        2 * scene.probe.fillet_radius_m)
+    deformed = (corners + result.point_displacement_m[skin]).mean(axis=1)
+    distance, _ = contact.ProbeIndenter(scene.probe, pose).closest(deformed)
+    assert np.all(distance >= -unavoidable - contact.PENETRATION_TOLERANCE_M), (-distance - unavoidable).max()
 
 
 def test_the_papers_sequence_runs_to_its_5_mm_frame(coarse):
@@ -184,25 +198,40 @@ def test_the_papers_sequence_runs_to_its_5_mm_frame(coarse):
         pose = stamped.to_pose()
         result, start = large_contact.solve_large_contact(mechanics, scene, pose,
                                                           back_project(scene.probe, scene.box, pose), start)
-        _every_check_holds(result, mechanics)
+        _every_check_holds(result, mechanics, scene, pose)
         forces.append(result.normal_force_n)
     assert result.indentation_m > 4.9e-3
     assert np.all(np.diff(forces) > 0)  # deeper presses harder
 
 
-def test_untilted_indentation_to_8_mm_passes_every_check(coarse):
-    """Skin pressed round the probe's 2 mm fillets, where the earlier active-set Newton stalled from 4 mm."""
+def test_untilted_indentation_to_12_mm_passes_every_check(coarse):
+    """Skin pressed round the probe's 2 mm fillets, where the earlier active-set Newton stalled from 4 mm and
+    contact at the nodes alone stalled at 12 mm (skin folding round the fillet between nodes)."""
     scene, mechanics = coarse
+    start, forces = None, []
+    for depth_mm in (4.0, 8.0, 12.0):
+        pose = tilted_pose_mm([0, 0, -depth_mm], 0.0)
+        result, start = large_contact.solve_large_contact(mechanics, scene, pose,
+                                                          back_project(scene.probe, scene.box, pose), start)
+        _every_check_holds(result, mechanics, scene, pose)
+        forces.append(result.normal_force_n)
+    linear = contact.solve_contact(mechanics, scene.probe, pose, back_project(scene.probe, scene.box, pose), None)
+    assert linear.min_det_f < 0 or linear.problems  # beyond the linear model's reach
+    assert forces[1] > 2 * forces[0] and forces[2] > 1.5 * forces[1]  # neo-Hookean stiffens in compression
+
+
+def test_a_1000_times_stiffer_vessel_wall_is_pressed_to_8_mm(scene_path):
+    """A calcified wall (100 MPa) just under the probe: the skin between it and the probe is squeezed hard."""
+    scene = load_scene(scene_path, ["mesh.level=coarse", "materials.vessel_wall.youngs_modulus_kPa=100000"])
+    mechanics = fem.precompute(scene)
     start, forces = None, []
     for depth_mm in (4.0, 8.0):
         pose = tilted_pose_mm([0, 0, -depth_mm], 0.0)
         result, start = large_contact.solve_large_contact(mechanics, scene, pose,
                                                           back_project(scene.probe, scene.box, pose), start)
-        _every_check_holds(result, mechanics)
+        _every_check_holds(result, mechanics, scene, pose)
         forces.append(result.normal_force_n)
-    linear = contact.solve_contact(mechanics, scene.probe, pose, back_project(scene.probe, scene.box, pose), None)
-    assert linear.min_det_f < 0 or linear.problems  # beyond the linear model's reach
-    assert forces[1] > 2 * forces[0]  # neo-Hookean stiffens in compression
+    assert forces[1] > 2 * forces[0]
 
 
 def test_a_probe_that_only_touches_the_skin_gets_the_unloaded_tissue(coarse):

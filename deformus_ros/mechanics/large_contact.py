@@ -1,27 +1,31 @@
 """Stage C, large strain: frictionless contact of the rigid probe with neo-Hookean tissue (`hyperelastic.py`).
 
-The contact is an augmented Lagrangian on the true surface: each top-surface node of the contact tile is
-pressed by p = max(0, lambda - k g), g its signed distance to the probe's closest point from where it is now
-and lambda its multiplier. For fixed multipliers this is the minimum of an energy (the tissue's strain energy
-plus sum p^2 / 2k), found by Newton's method with a backtracking line search on that energy; the multipliers
-are then updated to p, which shrinks every loaded node's gap about PENALTY_FACTOR times, until every loaded
-node is on the probe and none is inside it within the tolerance. A node leaves contact where its pressure
-falls to zero and joins where it penetrates, with no active set to cycle: an earlier active-set Newton
-stalled where skin is pressed round the probe's fillet, whose curvature makes the tangent indefinite there.
+The contact is an augmented Lagrangian on the true surface, surface to surface: its contact points are the
+top-surface nodes of the contact tile and the centroids of the skin facets between them (`_contact_points`;
+a facet's centroid may lie inside the probe by the depth a flat facet on the fillet cannot avoid), each
+pressed by p = max(0, lambda - k g), g its signed gap to the probe's closest point from where it is now and
+lambda its multiplier, and carried to the nodes by the facet's shape functions. For fixed multipliers this
+is the minimum of an energy (the tissue's strain energy plus sum p^2 / 2k), found by Newton's method with a
+backtracking line search on that energy; the multipliers are then updated to p, which shrinks every loaded
+point's gap about PENALTY_FACTOR times, until every loaded point is on the probe and none is inside it within
+the tolerance. A point leaves contact where its pressure falls to zero and joins where it penetrates, with no
+active set to cycle: an earlier active-set Newton stalled where skin is pressed round the probe's fillet,
+whose curvature makes the tangent indefinite there.
+
 The probe moves from where the last solution was (the previous frame of a sequence, or first contact) in
 equal steps of at most LOAD_STEP_M, each solved to equilibrium and each starting from the last step's change
 extrapolated (a secant predictor).
 
-Each Newton step is truncated conjugate gradients on K_T + k N N^T - p H (H: the Hessian of the distance to
-the probe, the fillet's curvature), stopped where a direction of negative curvature appears, so it is a
-descent direction even where that tangent is indefinite. It is preconditioned by the exact inverse of the
-*linear* stiffness plus the penalty (its factorisation and the tile's condensed compliance, both precomputed
-for the linear model; Woodbury): K_T changes every iteration but is never factorised (the default mesh's
-factorisation takes seconds). A step is shortened until no element inverts (J > 0 at every quadrature point)
-and the energy falls.
+Each Newton step is truncated conjugate gradients on K_T + S^T (k N N^T - p H) S (S: the contact points'
+weights, H: the Hessian of the distance to the probe, the fillet's curvature), stopped where a direction of
+negative curvature appears, so it is a descent direction even where that tangent is indefinite. It is
+preconditioned by the exact inverse of the *linear* stiffness plus the penalty (its factorisation and the
+tile's condensed compliance, both precomputed for the linear model; Woodbury): K_T changes every iteration
+but is never factorised (the default mesh's factorisation takes seconds). A step is shortened until no
+element inverts (J > 0 at every quadrature point) and the energy falls.
 
 A solution is returned only when it is converged: the residual below RESIDUAL_TOLERANCE of the contact
-force, every loaded node on the probe within PENETRATION_TOLERANCE_M, no node inside it, and the load
+force, every loaded point on the probe within PENETRATION_TOLERANCE_M, no point inside it, and the load
 balance (contact force against the support's reaction) closed to LOAD_BALANCE_TOLERANCE. Anything else --
 too deep, an element that would invert, no convergence -- is a ContactError that says what and where,
 never a NaN.
@@ -33,6 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
+import scipy.sparse as sp
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..backprojection import BackProjection, back_project
@@ -42,7 +47,7 @@ from .assembly import Mechanics
 from .condensation import TILE_MARGIN_M, contact_tile
 from .contact import (MAX_TILE_ATTEMPTS, PENETRATION_TOLERANCE_M, ContactError, ContactResult,
                       ProbeIndenter, reachable_region, solve_contact)
-from .fields import deformation_gradient_det
+from .fields import P2_LOCAL_EDGES, deformation_gradient_det
 from .hyperelastic import NeoHookean, model_for
 
 # The probe moves at most this far between two equilibria (first contact -> pose, or frame -> frame).
@@ -93,6 +98,8 @@ class Equilibrium:
     pose: Pose
     displacement: np.ndarray  # (n_dofs,) over all DOFs
     contact_force_n: np.ndarray  # (P,) each mesh point's normal contact force: the next solve's multipliers
+    tile_index: tuple | None = None  # the tile it was solved on, and its contact points' forces (Q,): the
+    contact_point_force_n: np.ndarray | None = None  # next solve's multipliers where it uses the same tile
 
 
 def solve_large_contact(mechanics: Mechanics, scene: Scene, pose: Pose, back_projection: BackProjection,
@@ -125,14 +132,20 @@ def solve_large_contact(mechanics: Mechanics, scene: Scene, pose: Pose, back_pro
         if prepared:
             timings["contact_prepare"] = timings.get("contact_prepare", 0.0) + time.perf_counter() - clock
         clock = time.perf_counter()
-        solver = _TileSolver(mechanics, model, tile)
-        u, pressure, iterations = start.displacement.copy(), start.contact_force_n[tile.points], 0
+        solver = _TileSolver(mechanics, model, tile, scene.probe.fillet_radius_m)
+        if start.tile_index == tile.index:
+            pressure = start.contact_point_force_n.copy()
+        else:
+            pressure = solver.on_points(start.contact_force_n[tile.points])
+        u, iterations = start.displacement.copy(), 0
         increment = None  # the last load step's change; the path's steps are equal, so it predicts the next
         predictor_prepare = 0.0  # condensing a tile for the linear predictor: preparation, not this stage
         for step_pose, last in _pose_path(start.pose, pose, scene.probe):
             if increment is None:
                 increment, condensing = _linear_increment(mechanics, scene, tile, start.pose, step_pose)
                 predictor_prepare += condensing
+                if increment is not None:
+                    increment = increment[0], solver.on_points(increment[1])
             guess = (u, pressure) if increment is None else solver.predicted(u, pressure, *increment)
             solved_u, solved_pressure, used = solver.equilibrium(ProbeIndenter(scene.probe, step_pose), *guess,
                                                                  final=last)
@@ -148,8 +161,8 @@ def solve_large_contact(mechanics: Mechanics, scene: Scene, pose: Pose, back_pro
         if not penetrating.any():
             result = solver.result(indenter, u, pressure, back_projection.indentation_m, iterations, gap, timings)
             contact_force = np.zeros(len(mechanics.points_m))
-            contact_force[tile.points] = pressure
-            return result, Equilibrium(pose, u, contact_force)
+            contact_force[tile.points] = solver.contact_points.T @ pressure
+            return result, Equilibrium(pose, u, contact_force, tile.index, pressure)
         lower = np.minimum(lower, top[penetrating, :2].min(axis=0) - TILE_MARGIN_M)
         upper = np.maximum(upper, top[penetrating, :2].max(axis=0) + TILE_MARGIN_M)
     raise ContactError(f"neo-Hookean contact: the skin outside the largest contact tile penetrates the probe by "
@@ -178,6 +191,70 @@ def _linear_increment(mechanics: Mechanics, scene: Scene, tile, from_pose: Pose,
             force[linear.tile.points] = np.linalg.norm(linear.nodal_forces_n, axis=1)
         states.append((displacement, force[tile.points]))
     return (states[1][0] - states[0][0], states[1][1] - states[0][1]), prepared
+
+
+def _contact_points(mechanics: Mechanics, tile, fillet_radius_m: float) -> tuple[sp.csr_matrix, np.ndarray]:
+    """(Q, B) the contact points as weights of the tile's points: first the points themselves, then the
+    centroid of each skin facet wholly in the tile; and (Q,) how far each may lie inside the probe, its chord
+    allowance.
+
+    Holding only the nodes out of the probe let a facet between them pass into the probe's fillet (measured
+    at facet centroids: up to 1.8 mm at 8 mm on the coarse mesh), and skin folding round the fillet between
+    nodes stalled Newton. A flat facet whose corners lie on the fillet (radius r) cannot follow it, though: its
+    centroid lies inside by var(s) / 2r, s the corners' positions across the fillet's axis, at most
+    (largest eigenvalue of the corners' covariance) / 2r, whatever the facet's orientation. That much a linear
+    facet's centroid may lie inside; over the probe's flat face it allows nothing (a facet whose corners are
+    held on a plane lies on it). Held strictly out, the coarse mesh pressed 14 % harder at 2 mm and 45 %
+    harder over the 30 deg tilt's first millimetre than with nodes only; with the allowance 0.7 % and 0 %.
+    Quadratic facets bend with the fillet: no allowance."""
+    facets, midpoints = _skin_facets(mechanics)
+    position = np.full(len(mechanics.points_m), -1)
+    position[tile.points] = np.arange(len(tile.points))
+    inside = (position[facets] >= 0).all(axis=1)
+    if midpoints is not None:
+        inside &= (position[midpoints] >= 0).all(axis=1)
+    corners = position[facets[inside]]
+    n_tile, n_facets = len(tile.points), len(corners)
+    centroids = n_tile + np.arange(n_facets)
+    if midpoints is None:
+        columns, weights = corners, np.full((n_facets, 3), 1 / 3)
+        offsets = tile.points_m[corners] - tile.points_m[corners].mean(axis=1, keepdims=True)
+        spread = np.linalg.eigvalsh(np.einsum("fia,fib->fab", offsets, offsets) / 3)[:, -1]
+        allowance = spread / (2 * fillet_radius_m)
+    else:  # the 6-node triangle at its centroid: -1/9 at each corner, 4/9 at each edge's midpoint
+        columns = np.hstack([corners, position[midpoints[inside]]])
+        weights = np.tile(np.r_[np.full(3, -1 / 9), np.full(3, 4 / 9)], (n_facets, 1))
+        allowance = np.zeros(n_facets)
+    rows = np.concatenate([np.arange(n_tile), np.repeat(centroids, columns.shape[1])])
+    matrix = sp.csr_matrix((np.concatenate([np.ones(n_tile), weights.ravel()]),
+                            (rows, np.concatenate([np.arange(n_tile), columns.ravel()]))),
+                           shape=(n_tile + n_facets, n_tile))
+    return matrix, np.concatenate([np.zeros(n_tile), allowance])
+
+
+def _skin_facets(mechanics: Mechanics):
+    """The skin's triangles: (F, 3) vertex points, and for quadratic elements (F, 3) the points at the
+    middle of their edges 01, 12, 02 (else None). Once per mechanics."""
+    if "skin_facets" not in mechanics._runtime:
+        vertices = mechanics.element_points[:, :4]
+        faces = np.sort(np.concatenate([vertices[:, [1, 2, 3]], vertices[:, [0, 2, 3]], vertices[:, [0, 1, 3]],
+                                        vertices[:, [0, 1, 2]]]), axis=1)
+        unique, count = np.unique(faces, axis=0, return_counts=True)
+        on_top = np.zeros(len(mechanics.points_m), dtype=bool)
+        on_top[mechanics.top_points] = True
+        facets = unique[(count == 1) & on_top[unique].all(axis=1)]
+        midpoints = None
+        if mechanics.order == 2:
+            n = len(mechanics.points_m)
+            ends = np.array(P2_LOCAL_EDGES)
+            pair = np.sort(mechanics.element_points[:, ends], axis=2).reshape(-1, 2).astype(np.int64)
+            code, middle = pair[:, 0] * n + pair[:, 1], mechanics.element_points[:, 4:10].ravel()
+            code, first = np.unique(code, return_index=True)
+            middle = middle[first]
+            midpoints = np.stack([middle[np.searchsorted(code, facets[:, a].astype(np.int64) * n + facets[:, b])]
+                                  for a, b in ((0, 1), (1, 2), (0, 2))], axis=1)
+        mechanics._runtime["skin_facets"] = (facets, midpoints)
+    return mechanics._runtime["skin_facets"]
 
 
 def _truncated_cg(hessian, rhs: np.ndarray, precondition, tolerance: float) -> np.ndarray:
@@ -250,19 +327,34 @@ def _pose_path(start: Pose, end: Pose, probe: Probe):
 class _TileSolver:
     """Newton iterations for one mechanics, neo-Hookean model and contact tile."""
 
-    def __init__(self, mechanics: Mechanics, model: NeoHookean, tile):
+    def __init__(self, mechanics: Mechanics, model: NeoHookean, tile, fillet_radius_m: float):
         self.mechanics, self.model, self.tile = mechanics, model, tile
         self.free = np.zeros(model.n_dofs, dtype=bool)
         self.free[mechanics.free_dofs] = True
         self.tile_dofs = mechanics.point_dofs[tile.points]  # (B, 3)
+        self.contact_points, self.chord_allowance_m = _contact_points(mechanics, tile, fillet_radius_m)
         self.factor = mechanics.single_precision_factor()
-        n = len(tile.points)
-        self.compliance4 = tile.compliance.reshape(n, 3, n, 3)
         stiffness_scale_n_m = float(mechanics.stiffness.diagonal()[self.tile_dofs].mean())
         self.penalty_n_m = PENALTY_FACTOR * stiffness_scale_n_m
         self.max_penalty_n_m = PENALTY_FACTOR ** 4 * stiffness_scale_n_m
         # Below this residual a state counts as unloaded: the force that moves a node by a micrometre.
         self.force_floor_n = stiffness_scale_n_m * 1e-6
+
+    def on_points(self, node_values: np.ndarray) -> np.ndarray:
+        """Per-tile-point values (B,) as per-contact-point ones (Q,): the points' own, 0 between them."""
+        out = np.zeros(self.contact_points.shape[0])
+        out[:len(node_values)] = node_values
+        return out
+
+    def _gaps(self, indenter, positions: np.ndarray, points=slice(None)):
+        """Each contact point's gap to the probe (its distance plus its chord allowance) and the probe's
+        normal there, for the contact points `points` at `positions`."""
+        distance, normal = indenter.closest(positions)
+        return distance + self.chord_allowance_m[points], normal
+
+    def _contact_positions(self, u: np.ndarray) -> np.ndarray:
+        """Where each contact point (Q x 3) is at displacement `u`."""
+        return self.contact_points @ (self.tile.points_m + u[self.tile_dofs])
 
     # ---------------------------------------------------------------------------------- one load step
     def predicted(self, u, pressure_n, u_increment, pressure_increment):
@@ -276,16 +368,16 @@ class _TileSolver:
 
     def equilibrium(self, indenter: ProbeIndenter, u: np.ndarray, pressure_n: np.ndarray,
                     final: bool) -> tuple[np.ndarray, np.ndarray, int]:
-        """The equilibrium against the probe at `indenter`, from displacement `u` (n_dofs,) and each tile
-        node's normal contact force `pressure_n` (B,) as the first multipliers. Returns the displacement,
-        the contact forces and the Newton iterations spent."""
+        """The equilibrium against the probe at `indenter`, from displacement `u` (n_dofs,) and each contact
+        point's normal force `pressure_n` (Q,) as the first multipliers. Returns the displacement, the contact
+        points' forces and the Newton iterations spent."""
         residual_tolerance = RESIDUAL_TOLERANCE if final else INTERMEDIATE_RESIDUAL_TOLERANCE
         penetration_tolerance = PENETRATION_TOLERANCE_M if final else INTERMEDIATE_PENETRATION_M
         multiplier, iterations, violation = pressure_n.copy(), 0, np.inf
         for _ in range(MAX_MULTIPLIER_UPDATES):
             u, used = self._minimise(indenter, u, multiplier, residual_tolerance)
             iterations += used
-            gap, _ = indenter.closest(self.tile.points_m + u[self.tile_dofs])
+            gap, _ = self._gaps(indenter, self._contact_positions(u))
             pressure_n = np.maximum(multiplier - self.penalty_n_m * gap, 0.0)
             off_surface = (pressure_n > 0) & (np.abs(gap) > penetration_tolerance)
             last_violation, violation = violation, max(float(np.abs(gap[pressure_n > 0]).max(initial=0.0)),
@@ -295,7 +387,7 @@ class _TileSolver:
                 # below), the gaps shrink slowly: a stiffer penalty speeds them up.
                 self.penalty_n_m = min(self.penalty_n_m * PENALTY_FACTOR, self.max_penalty_n_m)
             if not (off_surface.any() or (gap < -penetration_tolerance).any()):
-                unloaded_gap, _ = indenter.closest(self.tile.points_m)
+                unloaded_gap, _ = self._gaps(indenter, self._contact_positions(np.zeros_like(u)))
                 if not pressure_n.any() and (unloaded_gap >= -penetration_tolerance).all():
                     u = np.zeros_like(u)  # nothing loads the tissue: its stress-free state, exactly
                 return u, pressure_n, iterations
@@ -308,13 +400,13 @@ class _TileSolver:
         """Everything Newton needs at `u` for the multipliers: internal force, tangent (or None), the
         augmented energy, its gradient over the free DOFs, and each tile node's contact force and normal."""
         force, matrix, energy, min_j = self.model.evaluate(u, tangent=tangent)
-        gap, normal = indenter.closest(self.tile.points_m + u[self.tile_dofs])
+        gap, normal = self._gaps(indenter, self._contact_positions(u))
         pressure_n = np.maximum(multiplier - self.penalty_n_m * gap, 0.0)
         if not (min_j > 0 and np.isfinite(energy)):
             return _State(u, force, matrix, np.inf, None, pressure_n, normal, min_j)
         energy += float(pressure_n @ pressure_n) / (2 * self.penalty_n_m)
         gradient = force.copy()
-        gradient[self.tile_dofs] -= pressure_n[:, None] * normal
+        gradient[self.tile_dofs] -= self.contact_points.T @ (pressure_n[:, None] * normal)
         gradient[~self.free] = 0.0
         return _State(u, force, matrix, energy, gradient, pressure_n, normal, min_j)
 
@@ -350,14 +442,15 @@ class _TileSolver:
         even where the tangent is not positive definite (the probe's curvature term can make it so). Returned
         with the preconditioner."""
         loaded = state.pressure_n > 0
-        dofs, normal = self.tile_dofs[loaded], state.normal[loaded]
-        curvature = _curvature_stiffness(indenter, self.tile.points_m[loaded] + state.u[dofs],
+        normal, weights = state.normal[loaded], self.contact_points[loaded]
+        curvature = _curvature_stiffness(indenter, self._contact_positions(state.u)[loaded],
                                          state.pressure_n[loaded])
-        node_stiffness = self.penalty_n_m * normal[:, :, None] * normal[:, None, :] - curvature
+        point_stiffness = self.penalty_n_m * normal[:, :, None] * normal[:, None, :] - curvature
+        dofs, weights_t = self.tile_dofs, weights.T.tocsr()
 
-        def hessian(vector):  # K_T + k N N^T - lambda H, over the free DOFs
+        def hessian(vector):  # K_T + S^T (k N N^T - lambda H) S, over the free DOFs
             out = state.tangent @ vector
-            out[dofs] += np.einsum("iab,ib->ia", node_stiffness, vector[dofs])
+            out[dofs] += weights_t @ np.einsum("iab,ib->ia", point_stiffness, weights @ vector[dofs])
             return np.where(self.free, out, 0.0)
 
         tolerance = float(np.clip(relative_residual, *KRYLOV_TOLERANCE_RANGE))
@@ -372,10 +465,14 @@ class _TileSolver:
         the tile's nodes alone."""
         linear = float(state.force @ step)  # the step is zero on the fixed DOFs
         quadratic = float(step @ (state.tangent @ step))
-        start, motion = self.tile.points_m + state.u[self.tile_dofs], step[self.tile_dofs]
-        points = start[None] + MODEL_FRACTIONS[:, None, None] * motion[None]
-        gap, _ = indenter.closest(points.reshape(-1, 3))
-        pressure = np.maximum(multiplier[None] - self.penalty_n_m * gap.reshape(len(MODEL_FRACTIONS), -1), 0.0)
+        start, motion = self._contact_positions(state.u), self.contact_points @ step[self.tile_dofs]
+        # Only a point that can press along the step (its gap below what it moves plus lambda / k) adds energy.
+        gap_now, _ = self._gaps(indenter, start)
+        can_press = gap_now - np.linalg.norm(motion, axis=1) < multiplier / self.penalty_n_m
+        points = start[can_press][None] + MODEL_FRACTIONS[:, None, None] * motion[can_press][None]
+        gap, _ = self._gaps(indenter, points.reshape(-1, 3), np.tile(np.flatnonzero(can_press), len(MODEL_FRACTIONS)))
+        pressure = np.maximum(multiplier[can_press][None]
+                              - self.penalty_n_m * gap.reshape(len(MODEL_FRACTIONS), -1), 0.0)
         energy = (MODEL_FRACTIONS * linear + 0.5 * MODEL_FRACTIONS ** 2 * quadratic
                   + (pressure ** 2).sum(axis=1) / (2 * self.penalty_n_m))
         return float(MODEL_FRACTIONS[np.argmin(energy)])
@@ -404,35 +501,41 @@ class _TileSolver:
         return out
 
     def _preconditioner(self, normal: np.ndarray, loaded: np.ndarray):
-        """The exact inverse of the linear stiffness plus the penalty along the loaded nodes' normals
-        (Woodbury, with the tile's condensed compliance): K_T differs from it only by the tissue's
-        nonlinearity, so MINRES needs few iterations."""
-        dofs = self.tile_dofs[loaded]
-        index = np.flatnonzero(loaded)
-        # N^T C N + I / k: the loaded nodes' compliance along their normals, with the penalty's.
-        coupling = np.einsum("ia,iajb,jb->ij", normal, self.compliance4[index][:, :, index], normal)
-        coupling_factor = scipy.linalg.cho_factor(coupling + np.eye(len(index)) / self.penalty_n_m)
+        """The exact inverse of the linear stiffness plus the penalty along the loaded contact points'
+        normals (Woodbury, with the tile's condensed compliance): K_T differs from it only by the tissue's
+        nonlinearity, so conjugate gradients need few iterations."""
+        # W (L x 3B): each loaded point's normal displacement per tile DOF; W C W^T + I / k its compliance.
+        weights = self.contact_points[loaded].tocoo()
+        n_tile = len(self.tile.points)
+        rows = np.repeat(weights.row, 3)
+        columns = (3 * weights.col[:, None] + np.arange(3)).ravel()
+        values = (weights.data[:, None] * normal[weights.row]).ravel()
+        projection = sp.csr_matrix((values, (rows, columns)), shape=(int(loaded.sum()), 3 * n_tile))
+        if not projection.shape[0]:
+            return self._back_solve
+        coupling = projection @ (projection @ self.tile.compliance).T
+        coupling_factor = scipy.linalg.cho_factor(coupling + np.eye(len(coupling)) / self.penalty_n_m)
+        dofs = self.tile_dofs.ravel()
 
         def precondition(vector):
             y = self._back_solve(vector)
-            if not len(index):
-                return y
-            correction = scipy.linalg.cho_solve(coupling_factor, np.einsum("ij,ij->i", y[dofs], normal))
+            correction = scipy.linalg.cho_solve(coupling_factor, projection @ y[dofs])
             load = np.zeros(self.model.n_dofs)
-            load[dofs] = correction[:, None] * normal
+            load[dofs] = projection.T @ correction
             return y - self._back_solve(load)
         return precondition
 
     # ---------------------------------------------------------------------------------- the result
     def result(self, indenter, u, pressure_n, indentation_m, iterations, top_gap, timings) -> ContactResult:
-        """The converged state as a ContactResult: each loaded node's force p n, checked against the
-        support's reaction."""
+        """The converged state as a ContactResult: each tile point's force, the contact points' forces p n
+        it carries (S^T p n), checked against the support's reaction."""
         mechanics, tile = self.mechanics, self.tile
         force, _, _, _ = self.model.evaluate(u, tangent=False)
         x = tile.points_m + u[self.tile_dofs]
         _, normal = indenter.closest(x)
-        active = pressure_n > 0
-        forces = pressure_n[:, None] * normal
+        point_gap, point_normal = self._gaps(indenter, self._contact_positions(u))
+        forces = self.contact_points.T @ (pressure_n[:, None] * point_normal)
+        active = np.linalg.norm(forces, axis=1) > 0
         total = forces.sum(axis=0)
         support = np.zeros(self.model.n_dofs)
         support[mechanics.fixed_dofs] = force[mechanics.fixed_dofs]
@@ -443,12 +546,12 @@ class _TileSolver:
                                f"force (tolerance {LOAD_BALANCE_TOLERANCE:g})")
         field = u[mechanics.point_dofs]
         area = tile.nodal_area_m2
-        pressure = pressure_n / area
+        pressure = np.einsum("ij,ij->i", forces, normal) / area
         min_det_f = float(deformation_gradient_det(mechanics, field).min())
         return ContactResult(
             in_contact=True, indentation_m=float(indentation_m), contact_force_n=total,
             normal_force_n=float(total @ indenter.beam), contact_area_m2=float(area[active].sum()),
-            max_penetration_m=float(max(0.0, -top_gap.min())), min_contact_pressure_pa=
+            max_penetration_m=float(max(0.0, -top_gap.min(), -point_gap.min())), min_contact_pressure_pa=
             float(pressure[active].min()) if active.any() else 0.0, iterations=iterations, converged=True,
             min_det_f=min_det_f, stages=tuple(timings), stage_seconds=dict(timings), tile=tile,
             nodal_forces_n=forces, contact_pressure_pa=pressure, active=active,
