@@ -9,6 +9,7 @@ from deformus_ros.mechanics import assembly as fem
 from deformus_ros.mechanics import contact, large_contact
 from deformus_ros.mechanics.fields import averaged_principal_strain
 from deformus_ros.mechanics.hyperelastic import neo_hookean
+from deformus_ros.mechanics.mesh import tet_faces
 from deformus_ros.mechanics.volume_patches import volume_patches
 from deformus_ros.pipeline import Simulator
 from deformus_ros.pose import tilted_pose_mm
@@ -175,10 +176,7 @@ def _every_check_holds(result, mechanics, scene, pose):
     assert result.problems == [] and result.converged
     assert result.min_det_f > 0 and result.max_penetration_m <= contact.PENETRATION_TOLERANCE_M
     assert result.min_contact_pressure_pa >= 0 and np.all(np.isfinite(result.point_displacement_m))
-    tets = mechanics.mesh.tets
-    faces = np.sort(np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 2, 3]], tets[:, [0, 1, 3]], tets[:, [0, 1, 2]]]),
-                    axis=1)
-    faces, count = np.unique(faces, axis=0, return_counts=True)
+    faces, count = np.unique(tet_faces(mechanics.mesh.tets), axis=0, return_counts=True)
     skin = faces[(count == 1) & np.all(mechanics.points_m[faces, 2] > -1e-9, axis=1)]
     corners = mechanics.points_m[skin]
     offsets = corners - corners.mean(axis=1, keepdims=True)

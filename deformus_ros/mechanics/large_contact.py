@@ -49,6 +49,7 @@ from .contact import (MAX_TILE_ATTEMPTS, PENETRATION_TOLERANCE_M, ContactError, 
                       ProbeIndenter, reachable_region, solve_contact)
 from .fields import P2_LOCAL_EDGES, deformation_gradient_det
 from .hyperelastic import NeoHookean, model_for
+from .mesh import tet_faces
 
 # The probe moves at most this far between two equilibria (first contact -> pose, or frame -> frame).
 LOAD_STEP_M = 1e-3
@@ -236,10 +237,7 @@ def _skin_facets(mechanics: Mechanics):
     """The skin's triangles: (F, 3) vertex points, and for quadratic elements (F, 3) the points at the
     middle of their edges 01, 12, 02 (else None). Once per mechanics."""
     if "skin_facets" not in mechanics._runtime:
-        vertices = mechanics.element_points[:, :4]
-        faces = np.sort(np.concatenate([vertices[:, [1, 2, 3]], vertices[:, [0, 2, 3]], vertices[:, [0, 1, 3]],
-                                        vertices[:, [0, 1, 2]]]), axis=1)
-        unique, count = np.unique(faces, axis=0, return_counts=True)
+        unique, count = np.unique(tet_faces(mechanics.element_points), axis=0, return_counts=True)
         on_top = np.zeros(len(mechanics.points_m), dtype=bool)
         on_top[mechanics.top_points] = True
         facets = unique[(count == 1) & on_top[unique].all(axis=1)]

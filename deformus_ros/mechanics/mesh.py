@@ -67,6 +67,13 @@ class TetMesh:
     key: str  # cache key (scene section hash + mesh options)
 
 
+def tet_faces(tets: np.ndarray) -> np.ndarray:
+    """(4M, 3) each tetrahedron's faces as sorted vertex triples (first four columns of `tets`): row k M + e is
+    element e's face opposite its vertex k, so a face two elements share appears twice and a boundary face once."""
+    v = np.asarray(tets)[:, :4]
+    return np.sort(np.concatenate([v[:, [1, 2, 3]], v[:, [0, 2, 3]], v[:, [0, 1, 3]], v[:, [0, 1, 2]]]), axis=1)
+
+
 def mesh_key(scene: Scene, embed_circles_m: tuple = (), refine_half_extent_m: tuple | None = None) -> str:
     # the mesh settings as resolved (defaults included), not only as written
     base = scene.section_hash("phantom", "inclusions", "materials", "probe") + f"-{scene.mesh.level}"

@@ -23,6 +23,8 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 
+from .mesh import tet_faces
+
 
 def volume_patches(tets: np.ndarray, labels: np.ndarray, elements_per_patch: int) -> np.ndarray:
     """The patch (M,) of each tetrahedron (M x 4 vertex indices, first four columns used; `labels` its
@@ -41,8 +43,7 @@ def volume_patches(tets: np.ndarray, labels: np.ndarray, elements_per_patch: int
 def _face_neighbours(tets: np.ndarray) -> np.ndarray:
     """(M, 4) the element across each face, -1 on the boundary."""
     m = len(tets)
-    faces = np.sort(np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 2, 3]], tets[:, [0, 1, 3]],
-                                    tets[:, [0, 1, 2]]]), axis=1).astype(np.int64)
+    faces = tet_faces(tets).astype(np.int64)
     n = int(tets.max()) + 1
     code = (faces[:, 0] * n + faces[:, 1]) * n + faces[:, 2]
     order = np.argsort(code, kind="stable")
