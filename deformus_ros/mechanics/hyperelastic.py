@@ -31,6 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .fields import P2_LOCAL_EDGES
+from .mesh import barycentric_gradients
 
 # 4-point rule, exact to degree 2 (Keast 1986): P2 gradients are linear, so K0 is integrated exactly.
 _P2_RULE_A, _P2_RULE_B = 0.5854101966249685, 0.1381966011250105
@@ -79,11 +80,7 @@ def neo_hookean(points_m: np.ndarray, element_points: np.ndarray, point_dofs: np
     point's x, y, z DOF, per-element Young's modulus and Poisson ratio (the linear model's mu, lambda), and
     each element's volume patch (None: each its own; P1 only)."""
     young, poisson = np.asarray(young_pa, dtype=float), np.asarray(poisson, dtype=float)
-    vertices = points_m[element_points[:, :4]]
-    jacobian = np.transpose(vertices[:, 1:] - vertices[:, :1], (0, 2, 1))
-    inverse = np.linalg.inv(jacobian)
-    grad_bary = np.concatenate([-inverse.sum(axis=1, keepdims=True), inverse], axis=1)  # (M, 4, 3)
-    volume = np.abs(np.linalg.det(jacobian)) / 6
+    grad_bary, volume = barycentric_gradients(points_m, element_points)
     if order == 1:
         gradients = grad_bary[:, None]
         weights = volume[:, None]

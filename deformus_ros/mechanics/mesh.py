@@ -74,6 +74,16 @@ def tet_faces(tets: np.ndarray) -> np.ndarray:
     return np.sort(np.concatenate([v[:, [1, 2, 3]], v[:, [0, 2, 3]], v[:, [0, 1, 3]], v[:, [0, 1, 2]]]), axis=1)
 
 
+def barycentric_gradients(points_m: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each tetrahedron's (first four columns of `tets`) barycentric gradients (M, 4, 3), d lambda_k / d x,
+    and its volume (M,)."""
+    vertices = points_m[np.asarray(tets)[:, :4]]
+    jacobian = np.transpose(vertices[:, 1:] - vertices[:, :1], (0, 2, 1))
+    inverse = np.linalg.inv(jacobian)
+    gradients = np.concatenate([-inverse.sum(axis=1, keepdims=True), inverse], axis=1)
+    return gradients, np.abs(np.linalg.det(jacobian)) / 6
+
+
 def mesh_key(scene: Scene, embed_circles_m: tuple = (), refine_half_extent_m: tuple | None = None) -> str:
     # the mesh settings as resolved (defaults included), not only as written
     base = scene.section_hash("phantom", "inclusions", "materials", "probe") + f"-{scene.mesh.level}"

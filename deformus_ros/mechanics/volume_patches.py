@@ -23,7 +23,7 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 
-from .mesh import tet_faces
+from .mesh import barycentric_gradients, tet_faces
 
 
 def volume_patches(tets: np.ndarray, labels: np.ndarray, elements_per_patch: int) -> np.ndarray:
@@ -95,12 +95,8 @@ def patch_volumetric_stiffness(points_m: np.ndarray, tets: np.ndarray, point_dof
                                lame_lambda_pa: np.ndarray, patch: np.ndarray) -> sp.csr_matrix:
     """The lambda term's stiffness D^T diag(lambda_P / V_P) D of linear tetrahedra, where row P of D is
     integral_P div N over the patch (`patch`, per element; lambda per element, one value within a patch)."""
-    vertices = points_m[tets[:, :4]]
-    jacobian = np.transpose(vertices[:, 1:] - vertices[:, :1], (0, 2, 1))
-    inverse = np.linalg.inv(jacobian)
-    gradients = np.concatenate([-inverse.sum(axis=1, keepdims=True), inverse], axis=1)  # (M, 4, 3)
-    volume = np.abs(np.linalg.det(jacobian)) / 6
-    n_elements, n_dofs, n_patches = len(tets), int(point_dofs.max()) + 1, int(patch.max()) + 1
+    gradients, volume = barycentric_gradients(points_m, tets)
+    n_dofs, n_patches = int(point_dofs.max()) + 1, int(patch.max()) + 1
     divergence = sp.csr_matrix(((volume[:, None, None] * gradients).ravel(),
                                 (np.repeat(patch, 12), point_dofs[tets[:, :4]].ravel())),
                                shape=(n_patches, n_dofs))
