@@ -65,6 +65,22 @@ def test_reference_envelope_matches_pymust_chain(pymust_case, probe, small_acq):
     assert correlation(image.envelope, theirs.envelope) >= 0.99
 
 
+def test_reference_rf_with_part_of_the_aperture_coupled_matches_pymust(probe, small_acq):
+    """The reference sums over the coupled elements only; pymust gets the same aperture as a zero transmit
+    apodisation for the others and their RF zeroed."""
+    pytest.importorskip("pymust")
+    pos, rc = speckle(np.random.default_rng(6), 300, (-8, 4), (1, 10))
+    coupled = np.zeros(probe.n_elements, bool)
+    coupled[10:40] = True  # a probe tilted onto one edge couples a run of elements
+    angle = small_acq.steering_angles_rad[0]
+    transmit = pymust_rf(pos, rc, small_acq, angle, coupled_elements=coupled)
+    ours = imaging.simulate_rf(pos, rc, probe, small_acq, [angle], fs_hz=transmit.fs_hz,
+                               n_samples=transmit.rf.shape[0], coupled_elements=coupled)[0]
+    assert not ours[:, ~coupled].any()
+    assert normalised_inner(ours, transmit.rf) >= 0.99
+    assert np.sum(ours * transmit.rf) / np.sum(transmit.rf ** 2) / transmit.n_fft == pytest.approx(1.0, abs=0.05)
+
+
 def test_reference_2d_rf_matches_pymust(probe, small_acq):
     pytest.importorskip("pymust")
     pos, rc = speckle(np.random.default_rng(4), 300, (-6, 6), (1, 10))

@@ -37,14 +37,19 @@ def pymust_param(acquisition: Acquisition, probe_name: str = "L11-5v"):
 
 
 def pymust_rf(positions_m: np.ndarray, amplitudes: np.ndarray, acquisition: Acquisition, angle_rad: float,
-              elevation: bool = True) -> PymustTransmit:
-    """SIMUS RF of one plane wave (3-D with elevation, else pymust's 2-D simus)."""
+              elevation: bool = True, coupled_elements: np.ndarray | None = None) -> PymustTransmit:
+    """SIMUS RF of one plane wave (3-D with elevation, else pymust's 2-D simus). coupled_elements (E,) bool:
+    the others transmit nothing (zero TXapodization) and their RF is zero."""
     import pymust
     param = pymust_param(acquisition)
     delays = pymust.txdelay(param, angle_rad)
+    if coupled_elements is not None:
+        param.TXapodization = np.asarray(coupled_elements, float)
     coords = (positions_m[:, 0], positions_m[:, 1], positions_m[:, 2]) if elevation else \
         (positions_m[:, 0], positions_m[:, 2])
     rf, spectrum = pymust.simus(*(v.reshape(1, -1) for v in (*coords, amplitudes)), delays, param.copy())
+    if coupled_elements is not None:
+        rf = rf * np.asarray(coupled_elements, float)[None, :]
     n_freq = spectrum.shape[0]
     n_fft = int(np.ceil(param.fs / 2 / param.fc * (n_freq - 1)))
     return PymustTransmit(rf=rf, n_fft=n_fft, fs_hz=n_fft * 2 * param.fc / (n_freq - 1))

@@ -32,12 +32,12 @@ ELEVATION_NODE_SPACING_HZ = 1.0e6  # elevation factor evaluated this far apart, 
 REFERENCE_TASKS = 4  # independent parts of the band in the reference sum (fixed: determinism)
 
 
-def _geometry(xd: Transducer, pos: np.ndarray, elevation: bool):
-    n, n_el, n_sub = len(pos), len(xd.element_x), len(xd.sub_offset)
+def _geometry(xd: Transducer, pos: np.ndarray, element_x: np.ndarray, elevation: bool):
+    n, n_el, n_sub = len(pos), len(element_x), len(xd.sub_offset)
     r = np.empty((n, n_el, n_sub))
     amp = np.empty((n, n_el, n_sub))
     rm = np.empty((n, n_el))
-    kern.scatterer_geometry(pos, xd.element_x, xd.sub_offset, 2 * np.pi * xd.fc / xd.c, xd.seg_length,
+    kern.scatterer_geometry(pos, element_x, xd.sub_offset, 2 * np.pi * xd.fc / xd.c, xd.seg_length,
                             xd.small_distance, 1.0 if elevation else 0.5, r, amp, rm)
     return r, amp, rm
 
@@ -57,25 +57,27 @@ def reference_spectra(xd: Transducer, pos: np.ndarray, rc: np.ndarray, angles, p
     keep = np.nonzero(20 * np.log10(1e-200 + gain / gain.max()) > SPECTRUM_THRESHOLD_DB)[0]
     k_first, n_freq = int(keep[0]), int(keep[-1] - keep[0] + 1)
     f = f_all[k_first: k_first + n_freq]
-    n_el, n_ang = len(xd.element_x), len(angles)
-    spectra = np.zeros((n_freq, n_el, n_ang), np.complex64)
-    if len(pos) == 0 or not coupled.any():
+    n_ang = len(angles)
+    spectra = np.zeros((n_freq, len(xd.element_x), n_ang), np.complex64)
+    # An uncoupled element neither transmits nor receives: its transmit apodisation and receive gain are
+    # zero, so the sum runs over the coupled elements only (a tilted probe couples a tenth of its aperture)
+    # and the uncoupled elements' spectra stay zero.
+    live = np.flatnonzero(coupled)
+    if len(pos) == 0 or len(live) == 0:
         return k_first, spectra, n_fft
 
-    r, amp, rm = _geometry(xd, pos, elevation)
-    delays = xd.plane_wave_delays(angles)  # (A, E)
-    # an uncoupled element's transmit apodisation is zero (the others keep their delays)
-    steering = (np.exp(1j * 2 * np.pi * f[:, None, None] * delays.T[None]) * coupled[None, :, None]
-                ).astype(np.complex64)  # (F, E, A)
+    r, amp, rm = _geometry(xd, pos, np.ascontiguousarray(xd.element_x[live]), elevation)
+    delays = xd.plane_wave_delays(angles)[:, live]  # (A, L)
+    steering = np.exp(1j * 2 * np.pi * f[:, None, None] * delays.T[None]).astype(np.complex64)  # (F, L, A)
     transmit_gain = (xd.pulse_spectrum(f) * xd.probe_spectrum(f)).astype(np.complex64)
-    receive_gain = xd.probe_spectrum(f) * df * (1.0 if elevation else xd.element_width)
-    receive_gain = (receive_gain[:, None] * coupled[None, :]).astype(np.complex64)  # (F, E)
+    receive_gain = (xd.probe_spectrum(f) * df * (1.0 if elevation else xd.element_width)).astype(np.complex64)
     # points behind the array get no transmitted pressure (SIMUS isOUT)
     weight = np.where(pos[:, 2] >= 0, rc, 0.0).astype(np.complex64)
     y = pos[:, 1].copy()
-    n_scat, n_sub = len(pos), len(xd.sub_offset)
+    n_scat, n_sub, n_el = len(pos), len(xd.sub_offset), len(live)
+    live_spectra = np.zeros((n_freq, n_el, n_ang), np.complex64)
     step = np.empty((n_scat, n_sub, n_el), np.complex64)
-    kern.propagation_state(r, amp, f[0], df, xd.atten_np_m_hz, xd.c, np.empty_like(step), step)
+    kern.propagation_factor(r, amp, df, xd.atten_np_m_hz, xd.c, False, step)
 
     # The elevation factor is evaluated at evenly spread frequencies and interpolated linearly in between
     # (SIMUS holds it constant instead, with more updates); the band is cut into REFERENCE_TASKS contiguous
@@ -97,8 +99,7 @@ def reference_spectra(xd: Transducer, pos: np.ndarray, rc: np.ndarray, angles, p
     def run(block_ids):
         k_start = blocks[block_ids[0]][0]
         state = np.empty((n_scat, n_sub, n_el), np.complex64)
-        kern.propagation_state(r, amp, f[k_start], df, xd.atten_np_m_hz, xd.c, state,
-                               np.empty_like(state))
+        kern.propagation_factor(r, amp, f[k_start], xd.atten_np_m_hz, xd.c, True, state)
         gain_hi = gains(k_start)
         for j in block_ids:
             k0, k1 = blocks[j]
@@ -112,12 +113,13 @@ def reference_spectra(xd: Transducer, pos: np.ndarray, rc: np.ndarray, angles, p
                                              resp)
                 field = resp @ steering[k0:k1]  # (nk, nb, A): transmitted pressure at each scatterer
                 field *= transmit_gain[k0:k1, None, None] * weight[None, b0:b1, None]
-                spectra[k0:k1] += np.swapaxes(resp, 1, 2) @ field
-            spectra[k0:k1] *= receive_gain[k0:k1, :, None]
+                live_spectra[k0:k1] += np.swapaxes(resp, 1, 2) @ field
+            live_spectra[k0:k1] *= receive_gain[k0:k1, None, None]
 
     with ThreadPoolExecutor(worker_threads()) as pool:
         for fut in [pool.submit(run, part) for part in tasks]:
             fut.result()
+    spectra[:, live] = live_spectra
     return k_first, spectra, n_fft
 
 

@@ -25,18 +25,18 @@ def scatterer_geometry(pos, x_el, sub_offset, k_center, seg_length, small_distan
 
 
 @numba.njit(cache=True, nogil=True)
-def propagation_state(r, amp, f0, df, atten_np_m_hz, c, state, step):
-    """Start of the recursive product over frequency: state = amp exp((-a f0 + i k0) r) and its
-    per-frequency-step factor step = exp((-a df + i dk) r). r, amp: (N, E, M); state, step: (N, M, E)."""
+def propagation_factor(r, amp, f, atten_np_m_hz, c, with_amplitude, out):
+    """out = exp((-a f + i k) r), k = 2 pi f / c, times amp when `with_amplitude`: the recursive product's
+    start (state, at the first frequency) or its per-step factor (f = the frequency step, no amplitude).
+    r, amp: (N, E, M); out: (N, M, E)."""
     n_scat, n_el, n_sub = r.shape
-    k0 = 2 * math.pi * f0 / c
-    dk = 2 * math.pi * df / c
+    k = 2 * math.pi * f / c
     for i in range(n_scat):
         for m in range(n_sub):
             for e in range(n_el):
                 d = r[i, e, m]
-                state[i, m, e] = amp[i, e, m] * cmath.exp((-atten_np_m_hz * f0 + 1j * k0) * d)
-                step[i, m, e] = cmath.exp((-atten_np_m_hz * df + 1j * dk) * d)
+                value = cmath.exp((-atten_np_m_hz * f + 1j * k) * d)
+                out[i, m, e] = amp[i, e, m] * value if with_amplitude else value
 
 
 @numba.njit(cache=True, nogil=True)
