@@ -64,13 +64,21 @@ def test_adhesion_lies_between_frictionless_and_fully_stuck(coarse, tilt_deg, in
     assert normal["frictionless"] < normal["adhesion"] < normal["stuck"]
 
 
-def test_a_node_stuck_on_the_rounded_edge_is_held_where_its_anchor_meets_the_probe(coarse):
+@pytest.fixture(scope="module")
+def coarse_patched(scene_path):
+    scene = load_scene(scene_path, ["mesh.level=coarse", "mesh.elements_per_volume_patch=4"])
+    return scene, assembly.precompute(scene)
+
+
+@pytest.mark.parametrize("phantom", ["coarse", "coarse_patched"])
+def test_a_node_stuck_on_the_rounded_edge_is_held_where_its_anchor_meets_the_probe(phantom, request):
     """A first frame anchors the skin where the probe, moved rigidly, carries it: on a tilted probe's rounded
     edge that can be millimetres outside the probe. A sticking node is held at the probe point closest to its
     anchor. Re-projected instead onto the tangent plane at its own closest point, a node anchored d outside a
     fillet of radius r moves by a gain of -d / r an iteration: beyond one fillet radius it jumped between two
-    planes for ever, and this frame was refused as not converged."""
-    scene, mechanics = coarse
+    planes for ever, and this frame was refused as not converged. On the patched mesh a node begins to stick
+    in what was the last iteration: the iterations go on until it is at its point (it was 7 um off)."""
+    scene, mechanics = request.getfixturevalue(phantom)
     pose = tilted_pose_mm((3, 4, -2), 12)
     back_projection = back_project(scene.probe, scene.box, pose)
     result = solve(scene, mechanics, pose, scene.friction)

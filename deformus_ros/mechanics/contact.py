@@ -452,12 +452,18 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
         # re-projection would converge, and on the fillet it need not converge there (for an anchor more
         # than a fillet radius outside the probe, a node jumped between two tangent planes for ever).
         held_at, held_distance, held_normal = deformed, distance, normal
+        off_hold = np.abs(distance)
         stuck = np.flatnonzero(s.active & s.stick)  # none in the frictionless stage
         if len(stuck):
             held_at, held_distance, held_normal = deformed.copy(), distance.copy(), normal.copy()
             held_at[stuck] = s.targets[stuck]
             held_distance[stuck], held_normal[stuck] = indenter.closest(s.targets[stuck])
-        if _hold_on_surface(x, distance, held_at, held_distance, held_normal, pulling, s.active, s.released,
+            # A sticking node is where it belongs when it is at that point, not merely on the probe: one
+            # that began to stick in the last iteration is still held on the tangent plane of where it
+            # slipped, on the surface to 0.01 um but micrometres from its point (d times the planes' angle).
+            off_hold[stuck] = np.linalg.norm(
+                deformed[stuck] - (s.targets[stuck] - held_distance[stuck, None] * held_normal[stuck]), axis=1)
+        if _hold_on_surface(x, distance, off_hold, held_at, held_distance, held_normal, pulling, s.active, s.released,
                             s.grazing, s.stick, s.normal, s.required,
                             no_slip if friction is None else s.slip_direction, friction is not None):
             changed = True
@@ -471,19 +477,20 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
 
 
 @numba.njit(cache=True)
-def _hold_on_surface(x, distance, held_at, held_distance, held_normal, pulling, active, released, grazing, stick,
-                     normal, required, slip_direction, with_friction):
+def _hold_on_surface(x, distance, off_hold, held_at, held_distance, held_normal, pulling, active, released,
+                     grazing, stick, normal, required, slip_direction, with_friction):
     """Hold every contact node, and every other node that penetrates the probe (unless it is being pulled
     off), on the tangent plane at the probe point closest to `held_at` (at `held_distance` from it, outward
-    normal `held_normal`), when any of them is off the surface (`distance`: each node's own); a node that
-    penetrates again after it was released in this stage is carried without friction (see `_iterate`).
-    Updates the state (`normal`, `required`, ...) in place; True when it changed."""
+    normal `held_normal`), when any of them is off the surface (`distance`: each node's own) or, for a contact
+    node, off the point it is held at (`off_hold`); a node that penetrates again after it was released in this
+    stage is carried without friction (see `_iterate`). Updates the state (`normal`, `required`, ...) in
+    place; True when it changed."""
     n = active.shape[0]
     penetrating = np.zeros(n, np.bool_)
     moved = False
     for i in range(n):
         penetrating[i] = not active[i] and not pulling[i] and distance[i] < -PENETRATION_TOLERANCE_M
-        if penetrating[i] or (active[i] and abs(distance[i]) > PENETRATION_TOLERANCE_M):
+        if penetrating[i] or (active[i] and off_hold[i] > PENETRATION_TOLERANCE_M):
             moved = True
     if not moved:
         return False
