@@ -274,12 +274,12 @@ def test_scipy_fallback_gives_the_pardiso_numbers(scene_path, monkeypatch):
     free = mechanics.free_dofs
     matrix = mechanics.stiffness[free][:, free].tocsr()
     size = 60
-    pardiso_schur = solver.schur_complement(matrix, size)
+    pardiso_schur = solver.schur_complement(matrix, np.arange(matrix.shape[0]), size)
     rhs = np.random.default_rng(3).normal(size=matrix.shape[0])
     pardiso_u = solver.Factorisation(matrix).solve(rhs)
     monkeypatch.setattr(solver, "_PARDISO", None)
     assert solver.backend() == "superlu"
-    fallback_schur = solver.schur_complement(matrix, size)
+    fallback_schur = solver.schur_complement(matrix, np.arange(matrix.shape[0]), size)
     assert np.abs(fallback_schur - pardiso_schur).max() < 1e-8 * np.abs(pardiso_schur).max()
     fallback_u = solver.Factorisation(matrix).solve(rhs)
     assert np.abs(fallback_u - pardiso_u).max() < 1e-8 * np.abs(pardiso_u).max()

@@ -160,5 +160,4 @@ def _condense(mechanics: Mechanics, points: np.ndarray) -> np.ndarray:
     free[mechanics.fixed_dofs] = False
     free[tile_dofs] = False
     order = np.concatenate([np.flatnonzero(free), tile_dofs])
-    ordered = mechanics.stiffness[order][:, order].tocsr()
-    return spd_inverse(schur_complement(ordered, len(tile_dofs)))
+    return spd_inverse(schur_complement(mechanics.stiffness, order, len(tile_dofs)))

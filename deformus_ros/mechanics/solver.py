@@ -43,9 +43,10 @@ def backend() -> str:
 
 
 class _Pardiso:
-    """Thin ctypes handle on MKL PARDISO for a symmetric positive definite matrix (upper triangle)."""
+    """Thin ctypes handle on MKL PARDISO for a symmetric positive definite matrix, given as its upper triangle
+    (CSR; the handle keeps its arrays, so a caller that holds no other reference to it frees nothing twice)."""
 
-    def __init__(self, matrix: sp.csr_matrix, schur_size: int = 0, single_precision: bool = False):
+    def __init__(self, upper: sp.csr_matrix, schur_size: int = 0, single_precision: bool = False):
         if schur_size and single_precision:  # the Schur complement is returned in double, and condenses tiles
             raise ValueError("a Schur complement is computed in double precision only")
         self._call_fn, pt_type = _PARDISO
@@ -59,11 +60,10 @@ class _Pardiso:
         self.iparm[34] = 1  # zero-based indices
         self.dtype = np.float32 if single_precision else np.float64
         self.iparm[27] = int(single_precision)  # factor, right-hand side and solution in single precision
-        upper = sp.triu(matrix, format="csr")
         upper.sort_indices()
         self.n = upper.shape[0]
-        self.indptr = upper.indptr.astype(np.int32)
-        self.indices = upper.indices.astype(np.int32)
+        self.indptr = upper.indptr.astype(np.int32, copy=False)
+        self.indices = upper.indices.astype(np.int32, copy=False)
         self.data = np.ascontiguousarray(upper.data, dtype=self.dtype)
         self.perm = np.zeros(self.n, dtype=np.int32)
         self.schur = None
@@ -114,16 +114,19 @@ class Factorisation:
 
     def __init__(self, matrix: sp.csr_matrix, single_precision: bool = False):
         if _PARDISO is not None:
-            self._solver = _Pardiso(matrix, single_precision=single_precision)
+            self._solver = _Pardiso(sp.triu(matrix, format="csr"), single_precision=single_precision)
             self.solve = self._solver.solve
         else:  # SuperLU in double: the fallback keeps one code path
             self.solve = spla.splu(matrix.tocsc()).solve
 
 
-def schur_complement(ordered: sp.csr_matrix, size: int) -> np.ndarray:
-    """S = K_BB - K_BI K_II^-1 K_IB for the last `size` rows/columns of `ordered` (dense, size x size)."""
+def schur_complement(matrix: sp.csr_matrix, order: np.ndarray, size: int) -> np.ndarray:
+    """S = K_BB - K_BI K_II^-1 K_IB of K = matrix[order][:, order], B its last `size` rows/columns (dense,
+    size x size); rows of `matrix` not in `order` are dropped. Only K's upper triangle is kept while PARDISO
+    factorises (the peak memory of a near-incompressible tile: 0.25 GB less than holding K whole)."""
     if _PARDISO is not None:
-        return _Pardiso(ordered, schur_size=size).schur
+        return _Pardiso(sp.triu(matrix[order][:, order], format="csr"), schur_size=size).schur
+    ordered = matrix[order][:, order].tocsr()
     n_interior = ordered.shape[0] - size
     k_ii = ordered[:n_interior, :n_interior].tocsc()
     k_ib = ordered[:n_interior, n_interior:].toarray()
