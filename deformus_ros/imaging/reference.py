@@ -60,8 +60,8 @@ def reference_spectra(xd: Transducer, pos: np.ndarray, rc: np.ndarray, angles, p
     n_ang = len(angles)
     spectra = np.zeros((n_freq, len(xd.element_x), n_ang), np.complex64)
     # An uncoupled element neither transmits nor receives: its transmit apodisation and receive gain are
-    # zero, so the sum runs over the coupled elements only (a tilted probe couples a tenth of its aperture)
-    # and the uncoupled elements' spectra stay zero.
+    # zero, so the sum runs over the coupled elements only (the paper's 30 deg tilted probe couples a tenth
+    # to a fifth of them) and the uncoupled elements' spectra stay zero.
     live = np.flatnonzero(coupled)
     if len(pos) == 0 or len(live) == 0:
         return k_first, spectra, n_fft
