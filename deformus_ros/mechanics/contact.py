@@ -388,8 +388,9 @@ def _contact_from_history(indenter, s: _ActiveSet, x: np.ndarray, points: np.nda
 
 def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | None) -> tuple[int, bool]:
     """Semi-smooth active-set iterations on the condensed system until the sets stop changing, every contact
-    node lies on the probe's surface (within PENETRATION_TOLERANCE_M of its closest point) and, with
-    friction, every slip direction has settled (return mapping).
+    node lies on the probe's surface (within PENETRATION_TOLERANCE_M of its closest point; a sticking node
+    within it of the probe point closest to its anchor) and, with friction, every slip direction has settled
+    (return mapping).
 
     With friction, a node on the rim of the contact can cycle: inactive, it is dragged into the probe; active,
     its adhesion tau0 (which does not vanish with the pressure) pulls it off. Such a node, penetrating again
@@ -463,8 +464,8 @@ def _iterate(tile: ContactTile, indenter, s: _ActiveSet, friction: Friction | No
             # slipped, on the surface to 0.01 um but micrometres from its point (d times the planes' angle).
             off_hold[stuck] = np.linalg.norm(
                 deformed[stuck] - (s.targets[stuck] - held_distance[stuck, None] * held_normal[stuck]), axis=1)
-        if _hold_on_surface(x, distance, off_hold, held_at, held_distance, held_normal, pulling, s.active, s.released,
-                            s.grazing, s.stick, s.normal, s.required,
+        if _hold_on_surface(x, distance, off_hold, held_at, held_distance, held_normal, pulling, s.active,
+                            s.released, s.grazing, s.stick, s.normal, s.required,
                             no_slip if friction is None else s.slip_direction, friction is not None):
             changed = True
         if friction is not None:

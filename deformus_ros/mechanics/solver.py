@@ -44,7 +44,8 @@ def backend() -> str:
 
 class _Pardiso:
     """Thin ctypes handle on MKL PARDISO for a symmetric positive definite matrix, given as its upper triangle
-    (CSR; the handle keeps its arrays, so a caller that holds no other reference to it frees nothing twice)."""
+    (CSR). PARDISO reads the arrays again in every phase, so the handle keeps them: the caller's own where
+    their dtype already fits (no copies), so the caller may drop its matrix."""
 
     def __init__(self, upper: sp.csr_matrix, schur_size: int = 0, single_precision: bool = False):
         if schur_size and single_precision:  # the Schur complement is returned in double, and condenses tiles
