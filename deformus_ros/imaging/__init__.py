@@ -111,7 +111,7 @@ def _complex_image(preset, xd, pos, rc, probe, acquisition, angles, elevation, a
         iq = fast_iq(xd, pos, rc, angles, grid, elevation, acquisition.receive_f_number, coupled)
     seconds["rf"] = time.perf_counter() - t
     t = time.perf_counter()
-    image = beamform(xd, iq, grid, receive_apodization=receive_apodization)
+    image = beamform(xd, iq, grid, receive_apodization=receive_apodization, received=coupled > 0)
     seconds["beamform"] = time.perf_counter() - t
     return image
 

@@ -10,12 +10,14 @@ import numpy as np
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def delay_and_sum(iq, t0, fs, inv_c, x_px, z_px, x_el, tx_delay, tx_rotation, half_aperture, hann, wc, out):
+def delay_and_sum(iq, received, t0, fs, inv_c, x_px, z_px, x_el, tx_delay, tx_rotation, half_aperture, hann, wc,
+                  out):
     """Coherently compounded delay-and-sum of baseband (I/Q) signals with linear interpolation, as pymust
     DASMTX does for each transmit: out[row, col] = sum_a sum_e w_e exp(i wc tau) IQ_ae(tau),
     tau = tx_delay[a, row, col] + |pixel - element| / c.
 
-    iq (E, A, T) sampled at t0 + n / fs (element-major: one element's transmits stay in cache);
+    iq (E, A, T) sampled at t0 + n / fs (element-major: one element's transmits stay in cache); an element
+    with received[e] False adds nothing and is skipped (its I/Q is zero);
     tx_rotation = exp(i wc tx_delay), precomputed per grid so that the inner loop needs no complex
     exponential; half_aperture (H,) receive half-width per row (inf = all elements); hann: Hann weights
     across the aperture instead of pymust's rectangle. Parallel over columns, one pixel per thread.
@@ -39,6 +41,8 @@ def delay_and_sum(iq, t0, fs, inv_c, x_px, z_px, x_el, tx_delay, tx_rotation, ha
             e_last = np.searchsorted(x_el, x + half, side="right")
             pixel = 0j
             for e in range(e_first, e_last):
+                if not received[e]:
+                    continue
                 dx = x - x_el[e]
                 weight = 1.0
                 if hann and math.isfinite(half):

@@ -44,10 +44,10 @@ def _geometry(xd: Transducer, pos: np.ndarray, element_x: np.ndarray, elevation:
 
 def reference_spectra(xd: Transducer, pos: np.ndarray, rc: np.ndarray, angles, period_s: float,
                       elevation: bool, coupled: np.ndarray, block: int = 512):
-    """SIMUS received spectra S[k, e, a] at f_k = k df (df = fs / n_fft, the FFT length covering
-    `period_s`), for the frequencies SIMUS keeps. coupled (E,): 1 for an element coupled to the tissue, 0
-    for one that neither transmits nor receives. Returns (k_first, S, n_fft); S includes SIMUS's
-    integration factor (df, times the element width in 2-D)."""
+    """SIMUS received spectra S[k, l, a] of the coupled elements live[l] at f_k = k df (df = fs / n_fft, the
+    FFT length covering `period_s`), for the frequencies SIMUS keeps. coupled (E,): 1 for an element coupled
+    to the tissue, 0 for one that neither transmits nor receives (its spectrum is zero). Returns (k_first, S,
+    live, n_fft); S includes SIMUS's integration factor (df, times the element width in 2-D)."""
     n_fft = scipy.fft.next_fast_len(int(math.ceil(period_s * xd.fs)))
     df = xd.fs / n_fft
     f_all = np.arange(int(2 * xd.fc / df) + 1) * df
@@ -58,13 +58,13 @@ def reference_spectra(xd: Transducer, pos: np.ndarray, rc: np.ndarray, angles, p
     k_first, n_freq = int(keep[0]), int(keep[-1] - keep[0] + 1)
     f = f_all[k_first: k_first + n_freq]
     n_ang = len(angles)
-    spectra = np.zeros((n_freq, len(xd.element_x), n_ang), np.complex64)
     # An uncoupled element neither transmits nor receives: its transmit apodisation and receive gain are
     # zero, so the sum runs over the coupled elements only (the paper's 30 deg tilted probe couples a tenth
-    # to a fifth of them) and the uncoupled elements' spectra stay zero.
+    # to a fifth of them).
     live = np.flatnonzero(coupled)
+    spectra = np.zeros((n_freq, len(live), n_ang), np.complex64)
     if len(pos) == 0 or len(live) == 0:
-        return k_first, spectra, n_fft
+        return k_first, spectra, live, n_fft
 
     r, amp, rm = _geometry(xd, pos, np.ascontiguousarray(xd.element_x[live]), elevation)
     delays = xd.plane_wave_delays(angles)[:, live]  # (A, L)
@@ -75,7 +75,6 @@ def reference_spectra(xd: Transducer, pos: np.ndarray, rc: np.ndarray, angles, p
     weight = np.where(pos[:, 2] >= 0, rc, 0.0).astype(np.complex64)
     y = pos[:, 1].copy()
     n_scat, n_sub, n_el = len(pos), len(xd.sub_offset), len(live)
-    live_spectra = np.zeros((n_freq, n_el, n_ang), np.complex64)
     step = np.empty((n_scat, n_sub, n_el), np.complex64)
     kern.propagation_factor(r, amp, df, xd.atten_np_m_hz, xd.c, False, step)
 
@@ -113,14 +112,13 @@ def reference_spectra(xd: Transducer, pos: np.ndarray, rc: np.ndarray, angles, p
                                              resp)
                 field = resp @ steering[k0:k1]  # (nk, nb, A): transmitted pressure at each scatterer
                 field *= transmit_gain[k0:k1, None, None] * weight[None, b0:b1, None]
-                live_spectra[k0:k1] += np.swapaxes(resp, 1, 2) @ field
-            live_spectra[k0:k1] *= receive_gain[k0:k1, None, None]
+                spectra[k0:k1] += np.swapaxes(resp, 1, 2) @ field
+            spectra[k0:k1] *= receive_gain[k0:k1, None, None]
 
     with ThreadPoolExecutor(worker_threads()) as pool:
         for fut in [pool.submit(run, part) for part in tasks]:
             fut.result()
-    spectra[:, live] = live_spectra
-    return k_first, spectra, n_fft
+    return k_first, spectra, live, n_fft
 
 
 def spectra_to_time(xd: Transducer, k_first, spectra, n_fft, t_first, n_samples, baseband: bool):
@@ -149,8 +147,7 @@ def reference_signals(xd: Transducer, pos, rc, angles, elevation: bool, coupled,
     n_el = len(xd.element_x)
     t_last = t_first + n_samples / xd.fs
     period = alias_free_period(xd, pos, angles, np.full(n_el, t_first), np.full(n_el, t_last))
-    k_first, spectra, n_fft = reference_spectra(xd, pos, rc, angles, period, elevation, coupled)
-    return spectra_to_time(xd, k_first, spectra, n_fft, t_first, n_samples, baseband)
+    return _element_signals(xd, pos, rc, angles, period, elevation, coupled, t_first, n_samples, baseband)
 
 
 def reference_iq(xd: Transducer, pos, rc, angles, grid: Grid, elevation: bool, coupled) -> np.ndarray:
@@ -159,5 +156,15 @@ def reference_iq(xd: Transducer, pos, rc, angles, grid: Grid, elevation: bool, c
     if len(pos) == 0:
         return np.zeros((n_el, n_ang, grid.n_samples), np.complex64)
     period = alias_free_period(xd, pos, angles, grid.read_first, grid.read_last)
-    k_first, spectra, n_fft = reference_spectra(xd, pos, rc, angles, period, elevation, coupled)
-    return spectra_to_time(xd, k_first, spectra, n_fft, grid.t_first, grid.n_samples, baseband=True)
+    return _element_signals(xd, pos, rc, angles, period, elevation, coupled, grid.t_first, grid.n_samples,
+                            baseband=True)
+
+
+def _element_signals(xd: Transducer, pos, rc, angles, period_s: float, elevation: bool, coupled, t_first: float,
+                     n_samples: int, baseband: bool) -> np.ndarray:
+    """Every element's signals (E, A, T): the coupled elements' transformed to time, the others' zero."""
+    k_first, spectra, live, n_fft = reference_spectra(xd, pos, rc, angles, period_s, elevation, coupled)
+    signals = np.zeros((len(xd.element_x), len(angles), n_samples), np.complex64)
+    if len(live):
+        signals[live] = spectra_to_time(xd, k_first, spectra, n_fft, t_first, n_samples, baseband)
+    return signals
