@@ -134,7 +134,9 @@ def fast_iq(xd: Transducer, pos, rc, angles, grid: Grid, elevation: bool, f_numb
                              xd.seg_length, xd.small_distance, 1.0 if elevation else 0.5,
                              xd.atten_np_m_hz * xd.fc, elevation, xd.inv_focus, xd.height,
                              *band)
-    spectrum = scipy.fft.fft(buf, axis=-1, workers=worker_threads())
+    # the elements outside the coupled span received nothing: their I/Q stays zero (a view, not a copy)
+    live = slice(runs[0][0], runs[-1][1] + 1)
+    spectrum = scipy.fft.fft(buf[live], axis=-1, workers=worker_threads())
     t = grid.t_first + np.arange(grid.n_samples) / xd.fs
     # path length ~ c t less half the largest steering delay (the front leaves the array over that time)
     path_of_t = np.maximum(0.0, xd.c * (t - 0.5 * float(xd.plane_wave_delays(angles).max())))
@@ -148,5 +150,5 @@ def fast_iq(xd: Transducer, pos, rc, angles, grid: Grid, elevation: bool, f_numb
         if not np.any(blend[b]):
             continue
         conv = scipy.fft.ifft(spectrum * pulses[b], axis=-1, workers=worker_threads())[..., pad: pad + grid.n_samples]
-        iq += conv * blend[b].astype(np.float32) if n_bins > 1 else conv
+        iq[live] += conv * blend[b].astype(np.float32) if n_bins > 1 else conv
     return iq
