@@ -196,6 +196,27 @@ def test_uncoupled_elements_neither_transmit_nor_receive(probe, scene, preset):
     assert not silent.envelope.any() and not silent.bmode.any()
 
 
+def test_the_beamformer_skips_only_elements_that_received_nothing(probe, small_acq):
+    """Skipping the silent elements changes no pixel; skipping one that received changes the image."""
+    from deformus_ros.imaging.beamforming import beamform
+    from deformus_ros.imaging.grid import image_grid
+    from deformus_ros.imaging.transducer import transducer
+    angles = small_acq.steering_angles_rad
+    xd = transducer(probe, small_acq)
+    grid = image_grid(probe, small_acq, tuple(angles), xd.fs)
+    rng = np.random.default_rng(12)
+    iq = (rng.standard_normal((probe.n_elements, len(angles), grid.n_samples))
+          + 1j * rng.standard_normal((probe.n_elements, len(angles), grid.n_samples))).astype(np.complex64)
+    received = np.zeros(probe.n_elements, bool)
+    received[50:80] = True  # under the small grid (x within 6 mm of the centre)
+    iq[~received] = 0
+    everything = beamform(xd, iq, grid)
+    np.testing.assert_array_equal(np.abs(beamform(xd, iq, grid, received=received)), np.abs(everything))
+    one_less = received.copy()
+    one_less[64] = False
+    assert np.abs(beamform(xd, iq, grid, received=one_less) - everything).max() > 0
+
+
 def test_coupling_mask_is_checked(probe, small_acq):
     for mask in (np.ones(probe.n_elements - 1, bool), np.ones(probe.n_elements)):
         with pytest.raises(ValueError, match=r"coupled_elements: .* expected a boolean mask of shape \(128,\)"):
