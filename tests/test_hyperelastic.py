@@ -234,6 +234,27 @@ def test_a_1000_times_stiffer_vessel_wall_is_pressed_to_8_mm(scene_path):
     assert forces[1] > 2 * forces[0]
 
 
+def test_a_load_step_newton_cannot_finish_is_halved(scene_path, monkeypatch):
+    """With volume patches (a mesh that does not lock) the skin folds round the fillet between 7 and 8 mm,
+    where Newton does not converge from the 7 mm equilibrium in its 40 iterations: that step is halved and
+    the frame passes every check; allowed no cut, the same frame is refused."""
+    scene = load_scene(scene_path, ["mesh.level=coarse", "mesh.elements_per_volume_patch=4"])
+    mechanics = fem.precompute(scene)
+
+    def press(depth_mm, start):
+        pose = tilted_pose_mm([0, 0, -depth_mm], 0.0)
+        return large_contact.solve_large_contact(mechanics, scene, pose, back_project(scene.probe, scene.box, pose),
+                                                 start)
+
+    _, at_4_mm = press(4.0, None)
+    with monkeypatch.context() as patched:
+        patched.setattr(large_contact, "MAX_LOAD_STEP_CUTS", 0)
+        with pytest.raises(contact.ContactError, match="did not converge in 40 Newton iterations"):
+            press(8.0, at_4_mm)
+    result, _ = press(8.0, at_4_mm)
+    _every_check_holds(result, mechanics, scene, tilted_pose_mm([0, 0, -8.0], 0.0))
+
+
 def test_a_probe_that_only_touches_the_skin_gets_the_unloaded_tissue(coarse):
     """The paper's first frame touches the skin at 30 deg without pressing it: no force, no displacement
     (this frame used to be refused as "no node stays in contact")."""

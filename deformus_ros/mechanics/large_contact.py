@@ -14,7 +14,9 @@ whose curvature makes the tangent indefinite there.
 
 The probe moves from where the last solution was (the previous frame of a sequence, or first contact) in
 equal steps of at most LOAD_STEP_M, each solved to equilibrium and each starting from the last step's change
-extrapolated (a secant predictor).
+extrapolated (a secant predictor). A step whose equilibrium is not found is cut in two halves, each solved
+the same way, at most MAX_LOAD_STEP_CUTS times over: where skin folds round the fillet, a millimetre is
+more than Newton's basin.
 
 Each Newton step is truncated conjugate gradients on K_T + S^T (k N N^T - p H) S (S: the contact points'
 weights, H: the Hessian of the distance to the probe, the fillet's curvature), stopped where a direction of
@@ -53,6 +55,9 @@ from .skin_points import skin_contact_points
 
 # The probe moves at most this far between two equilibria (first contact -> pose, or frame -> frame).
 LOAD_STEP_M = 1e-3
+# A load step that fails is halved, and its halves too, down to LOAD_STEP_M / 2^MAX_LOAD_STEP_CUTS: a step
+# that fails even so has cost at most 2^(MAX_LOAD_STEP_CUTS + 1) - 1 failed attempts before it is refused.
+MAX_LOAD_STEP_CUTS = 2
 MAX_NEWTON_ITERATIONS = 40  # per load step
 RESIDUAL_TOLERANCE = 1e-7  # |projected residual| / |contact force|
 LOAD_BALANCE_TOLERANCE = 1e-6  # |contact force + support reaction| / |contact force|
@@ -138,9 +143,10 @@ def solve_large_contact(mechanics: Mechanics, scene: Scene, pose: Pose, back_pro
             pressure = start.contact_point_force_n.copy()
         else:
             pressure = solver.on_points(start.contact_force_n[tile.points])
-        u, iterations = start.displacement.copy(), 0
+        u = start.displacement.copy()
         increment = None  # the last load step's change; the path's steps are equal, so it predicts the next
         predictor_prepare = 0.0  # condensing a tile for the linear predictor: preparation, not this stage
+        step_from = start.pose
         for step_pose, last in _pose_path(start.pose, pose, scene.probe):
             if increment is None:
                 increment, condensing = _linear_increment(mechanics, scene, tile, start.pose, step_pose)
@@ -148,11 +154,10 @@ def solve_large_contact(mechanics: Mechanics, scene: Scene, pose: Pose, back_pro
                 if increment is not None:
                     increment = increment[0], solver.on_points(increment[1])
             guess = (u, pressure) if increment is None else solver.predicted(u, pressure, *increment)
-            solved_u, solved_pressure, used = solver.equilibrium(ProbeIndenter(scene.probe, step_pose), *guess,
-                                                                 final=last)
+            solved_u, solved_pressure = solver.load_step(scene.probe, step_from, step_pose, (u, pressure), guess,
+                                                         last, MAX_LOAD_STEP_CUTS)
             increment = solved_u - u, solved_pressure - pressure
-            u, pressure = solved_u, solved_pressure
-            iterations += used
+            u, pressure, step_from = solved_u, solved_pressure, step_pose
         timings[STAGE] = timings.get(STAGE, 0.0) + time.perf_counter() - clock - predictor_prepare
         if predictor_prepare:
             timings["contact_prepare"] = timings.get("contact_prepare", 0.0) + predictor_prepare
@@ -160,7 +165,8 @@ def solve_large_contact(mechanics: Mechanics, scene: Scene, pose: Pose, back_pro
         gap, _ = indenter.closest(top + field[mechanics.top_points])
         penetrating = tile.outside & (gap < -PENETRATION_TOLERANCE_M)
         if not penetrating.any():
-            result = solver.result(indenter, u, pressure, back_projection.indentation_m, iterations, gap, timings)
+            result = solver.result(indenter, u, pressure, back_projection.indentation_m, solver.iterations, gap,
+                                   timings)
             contact_force = np.zeros(len(mechanics.points_m))
             contact_force[tile.points] = solver.contact_points.T @ pressure
             return result, Equilibrium(pose, u, contact_force, tile.index, pressure)
@@ -251,14 +257,14 @@ def _pose_path(start: Pose, end: Pose, probe: Probe):
     angle = float((rotations[1] * rotations[0].inv()).magnitude())
     reach = np.linalg.norm(end.position_m - start.position_m) + angle * probe.face_length_m / 2
     steps = max(1, int(np.ceil(reach / LOAD_STEP_M)))
-    slerp = Slerp([0.0, 1.0], rotations)
     for k in range(1, steps + 1):
-        t = k / steps
-        if k == steps:
-            yield end, True
-        else:
-            rotation = slerp([t]).as_matrix()[0]
-            yield Pose(start.position_m + t * (end.position_m - start.position_m), rotation), False
+        yield (end, True) if k == steps else (_pose_between(start, end, k / steps), False)
+
+
+def _pose_between(start: Pose, end: Pose, t: float) -> Pose:
+    """The pose a fraction t of the way from `start` to `end` (position linear, rotation slerped)."""
+    slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([start.rotation, end.rotation])))
+    return Pose(start.position_m + t * (end.position_m - start.position_m), slerp([t]).as_matrix()[0])
 
 
 class _TileSolver:
@@ -276,6 +282,7 @@ class _TileSolver:
         self.max_penalty_n_m = PENALTY_FACTOR ** 4 * stiffness_scale_n_m
         # Below this residual a state counts as unloaded: the force that moves a node by a micrometre.
         self.force_floor_n = stiffness_scale_n_m * 1e-6
+        self.iterations = 0  # Newton iterations spent, in failed load steps too
 
     def on_points(self, node_values: np.ndarray) -> np.ndarray:
         """Per-tile-point values (B,) as per-contact-point ones (Q,): the points' own, 0 between them."""
@@ -303,17 +310,35 @@ class _TileSolver:
             return u, pressure_n
         return guess, np.maximum(pressure_n + pressure_increment, 0.0)
 
+    def load_step(self, probe: Probe, from_pose: Pose, to_pose: Pose, start, guess, final: bool,
+                  cuts_left: int) -> tuple[np.ndarray, np.ndarray]:
+        """The equilibrium at `to_pose` (`equilibrium` from `guess`). Where it is not found, the step from
+        the equilibrium `start` (displacement, contact point forces) at `from_pose` is cut in two halves,
+        each solved the same way, with `cuts_left` more cuts allowed; the last failure is raised."""
+        penalty_n_m = self.penalty_n_m
+        try:
+            return self.equilibrium(ProbeIndenter(probe, to_pose), *guess, final=final)
+        except ContactError as failure:
+            if cuts_left == 0:
+                raise ContactError(f"{failure} (with the load step halved {MAX_LOAD_STEP_CUTS} times, to "
+                                   f"{LOAD_STEP_M / 2 ** MAX_LOAD_STEP_CUTS * 1e3:g} mm)") from None
+        # The failed attempt may have stiffened the penalty in vain: the halves start from the step's own.
+        self.penalty_n_m = penalty_n_m
+        middle = _pose_between(from_pose, to_pose, 0.5)
+        half = self.load_step(probe, from_pose, middle, start, start, False, cuts_left - 1)
+        guess = self.predicted(*half, half[0] - start[0], half[1] - start[1])
+        return self.load_step(probe, middle, to_pose, half, guess, final, cuts_left - 1)
+
     def equilibrium(self, indenter: ProbeIndenter, u: np.ndarray, pressure_n: np.ndarray,
-                    final: bool) -> tuple[np.ndarray, np.ndarray, int]:
+                    final: bool) -> tuple[np.ndarray, np.ndarray]:
         """The equilibrium against the probe at `indenter`, from displacement `u` (n_dofs,) and each contact
-        point's normal force `pressure_n` (Q,) as the first multipliers. Returns the displacement, the contact
-        points' forces and the Newton iterations spent."""
+        point's normal force `pressure_n` (Q,) as the first multipliers. Returns the displacement and the
+        contact points' forces."""
         residual_tolerance = RESIDUAL_TOLERANCE if final else INTERMEDIATE_RESIDUAL_TOLERANCE
         penetration_tolerance = PENETRATION_TOLERANCE_M if final else INTERMEDIATE_PENETRATION_M
-        multiplier, iterations, violation = pressure_n.copy(), 0, np.inf
+        multiplier, violation = pressure_n.copy(), np.inf
         for _ in range(MAX_MULTIPLIER_UPDATES):
-            u, used = self._minimise(indenter, u, multiplier, residual_tolerance)
-            iterations += used
+            u = self._minimise(indenter, u, multiplier, residual_tolerance)
             gap, _ = self._gaps(indenter, self._contact_positions(u))
             pressure_n = np.maximum(multiplier - self.penalty_n_m * gap, 0.0)
             off_surface = (pressure_n > 0) & (np.abs(gap) > penetration_tolerance)
@@ -327,7 +352,7 @@ class _TileSolver:
                 unloaded_gap, _ = self._gaps(indenter, self._contact_positions(np.zeros_like(u)))
                 if not pressure_n.any() and (unloaded_gap >= -penetration_tolerance).all():
                     u = np.zeros_like(u)  # nothing loads the tissue: its stress-free state, exactly
-                return u, pressure_n, iterations
+                return u, pressure_n
             multiplier = pressure_n
         raise ContactError(f"neo-Hookean contact: the contact forces did not settle in {MAX_MULTIPLIER_UPDATES} "
                            f"multiplier updates (gap up to {np.abs(gap[pressure_n > 0]).max(initial=0) * 1e3:.2g} "
@@ -347,7 +372,7 @@ class _TileSolver:
         gradient[~self.free] = 0.0
         return _State(u, force, matrix, energy, gradient, pressure_n, normal, min_j)
 
-    def _minimise(self, indenter, u, multiplier, residual_tolerance) -> tuple[np.ndarray, int]:
+    def _minimise(self, indenter, u, multiplier, residual_tolerance) -> np.ndarray:
         """Newton's method with a backtracking line search on the augmented energy for fixed multipliers."""
         state = self._state(indenter, u, multiplier, tangent=True)
         if state.gradient is None:
@@ -357,9 +382,10 @@ class _TileSolver:
             total = np.linalg.norm((state.pressure_n[:, None] * state.normal).sum(axis=0))
             residual = float(np.linalg.norm(state.gradient))
             if residual <= residual_tolerance * max(total, self.force_floor_n):
-                return state.u, iteration
+                return state.u
             if iteration == MAX_NEWTON_ITERATIONS:
                 break
+            self.iterations += 1
             step, precondition = self._newton_step(indenter, state, residual / max(total, self.force_floor_n))
             accepted = self._line_search(indenter, state, step, multiplier)
             if accepted is None:  # the truncated Newton step misled: the preconditioned gradient descends
