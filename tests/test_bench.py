@@ -21,7 +21,7 @@ def test_writes_report_results_and_plot(report):
     for name in results["sections"]:
         assert f"## {name}" in text
     assert (out / "accuracy_vs_time.png").stat().st_size > 10_000
-    assert (out / "imaging_scaling.png").stat().st_size > 10_000
+    assert (out / "cost_scaling.png").stat().st_size > 10_000
 
 
 def test_every_section_has_rows_with_times(report):
@@ -34,8 +34,11 @@ def test_every_section_has_rows_with_times(report):
     assert presets["preview"]["s/frame"] < presets["fast"]["s/frame"] < presets["reference"]["s/frame"]
     pymust = results["sections"]["pymust side by side"]["rows"]
     assert pymust[1]["speed-up"] > 1 and pymust[1]["envelope corr. to pymust"] > 0.99
-    scaling = {(r["preset"], r["axis"]): r for r in results["sections"]["Imaging cost scaling"]["rows"]}
+    scaling = {(r["preset"], r["axis"]): r for r in results["sections"]["Cost scaling"]["rows"]}
     assert scaling[("reference", "scatterers")]["fitted exponent"] > 0.5  # its cost is per scatterer
+    # a preview frame's cost is mostly its mechanics, which grows with the mesh (measured: 0.59)
+    assert scaling[("preview", "mesh DOFs")]["fitted exponent"] > 0.3
+    assert len(scaling[("preview", "mesh DOFs")]["sizes"].split()) == 2  # coarse and default in --quick
     effects = {r["variant"]: r for r in results["sections"]["Effects"]["rows"]}
     assert "contact" not in effects["deformation off"]["stages"].split()
     assert "friction" not in effects["friction off"]["stages"].split()

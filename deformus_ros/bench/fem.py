@@ -176,6 +176,45 @@ def mesh_level_rows(quick: bool):
                   "Frame = contact + friction solve, field recovery and checks."]
 
 
+# The cost-scaling section's mesh axis: the P1 levels, coarsest first (a quick run leaves out the fine one).
+SCALING_LEVELS = ("coarse", "default", "fine")
+
+
+def mesh_size_scaling_rows(quick: bool, presets=("preview", "fast", "reference")):
+    """How each preset's whole deforming frame grows with the mesh: the paper's sec. 3.2 frames (30 deg
+    tilt, friction on) at each P1 mesh level, 7 plane waves and about 4000 scatterers in a 1 mm slab (the
+    imaging axes' base), with the fitted log-log exponent of seconds against DOFs. Compilation, precompute
+    and each level's first tile are warmed before timing (`warm_frames`)."""
+    from deformus_ros.bench.effects import warm_frames
+    from deformus_ros.bench.imaging import fitted_exponent
+    from deformus_ros.mechanics import assembly
+    from deformus_ros.paths import default_scene_path
+    from deformus_ros.scene import load_scene
+    from deformus_ros.trajectory import paper_indentation_sequence
+    levels = SCALING_LEVELS[:2] if quick else SCALING_LEVELS
+    rows, mechanics_share = [], []
+    for preset in presets:
+        dofs, seconds = [], []
+        for level in levels:
+            scene = load_scene(default_scene_path(), [f"mesh.level={level}", "acquisition.elevation_slab_mm=1",
+                                                      "acquisition.plane_waves=7", "scatterers.density_per_mm3=6"])
+            poses = [p.to_pose() for p in paper_indentation_sequence(scene, frames=3 if quick else 5)[1:]]
+            frames, refused = warm_frames(scene, preset, poses)
+            if refused:
+                raise RuntimeError(f"mesh size scaling, {level} mesh, {preset}: {refused[0]}")
+            dofs.append(int(assembly.precompute(scene).stiffness.shape[0]))  # the simulator's, from memory
+            seconds.append(float(np.median([f.total_seconds for f in frames])))
+            mechanics = float(np.median([f.stage_seconds.get("contact", 0.0) + f.stage_seconds.get("friction", 0.0)
+                                         + f.stage_seconds.get("displacement_field", 0.0) for f in frames]))
+            mechanics_share.append(f"{preset} {level} {mechanics / seconds[-1]:.0%}")
+        rows.append({"preset": preset, "axis": "mesh DOFs", "sizes": " ".join(f"{d:g}" for d in dofs),
+                     "s/frame": " ".join(f"{t:.3g}" for t in seconds), "fitted exponent": fitted_exponent(dofs, seconds)})
+    return rows, [f"mesh DOFs: whole frames (back-projection, contact, friction, field, deformed scatterers, image) "
+                  f"of the sec. 3.2 sequence at the P1 levels {', '.join(levels)}, medians over its deforming "
+                  "frames. Share of contact, friction and field recovery in them: " + ", ".join(mechanics_share)
+                  + "."]
+
+
 def _print(report: dict) -> None:
     for name, r in report["levels"].items():
         print(f"{name:27} {r['dofs']:7d} DOFs, tile {r['condensed_dofs']:5d}, precompute {r['precompute_s']:6.1f} s, "

@@ -173,7 +173,7 @@ def pymust_rows(quick: bool):
                   f"{os.environ.get('OPENBLAS_NUM_THREADS')}; run side by side in one process."]
 
 
-def _fitted_exponent(sizes, seconds) -> float:
+def fitted_exponent(sizes, seconds) -> float:
     """Slope of log(seconds) against log(size), least squares."""
     return float(np.polyfit(np.log(sizes), np.log(seconds), 1)[0])
 
@@ -209,7 +209,7 @@ def scaling_rows(quick: bool):
                 times.append(seconds)
             rows.append({"preset": preset, "axis": axis if axis != "image width mm" else "pixels",
                          "sizes": " ".join(f"{s:g}" for s in sizes), "s/frame": " ".join(f"{t:.3g}" for t in times),
-                         "fitted exponent": _fitted_exponent(sizes, times)})
+                         "fitted exponent": fitted_exponent(sizes, times)})
     return rows, [f"Base: {base_scatterers} scatterers (1 mm slab over the crop), 7 plane waves, the 30 x 20 mm crop "
                   "at 0.1 mm (image size: crop width 10..30 mm); one axis varied at a time; medians, JIT and "
                   "per-run tables excluded. Exponent: slope of log time against log size."]

@@ -153,9 +153,12 @@ def presets(quick: bool):
     return preset_rows(quick)
 
 
-def imaging_scaling(quick: bool):
+def cost_scaling(quick: bool):
+    from .fem import mesh_size_scaling_rows
     from .imaging import scaling_rows
-    return scaling_rows(quick)
+    rows, notes = scaling_rows(quick)
+    mesh_rows, mesh_notes = mesh_size_scaling_rows(quick)
+    return rows + mesh_rows, notes + mesh_notes
 
 
 def pymust(quick: bool):
@@ -258,7 +261,7 @@ def dataset_throughput(quick: bool):
 
 SECTIONS = [("Scatterer map", scatterer_map), ("End-to-end frames", end_to_end),
             ("Scatterer density (paper Table 1)", density), ("Imaging presets", presets),
-            ("Imaging cost scaling", imaging_scaling), ("pymust side by side", pymust),
+            ("Cost scaling", cost_scaling), ("pymust side by side", pymust),
             ("Plane waves", plane_waves), ("FEM mesh level", mesh_levels),
             ("Mechanics models", mechanics_models), ("Effects", effects),
             ("Paper Table 2: uniformity", paper_table_2), ("Paper Fig. 2: vessel under indentation", paper_fig_2),
@@ -300,6 +303,6 @@ def plot_tradeoffs(results: dict, path) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
-    if "Imaging cost scaling" in s:
+    if "Cost scaling" in s:
         from .imaging import plot_scaling
-        plot_scaling(s["Imaging cost scaling"]["rows"], Path(path).with_name("imaging_scaling.png"))
+        plot_scaling(s["Cost scaling"]["rows"], Path(path).with_name("cost_scaling.png"))
