@@ -181,8 +181,8 @@ SCALING_LEVELS = ("coarse", "default", "fine")
 
 
 def mesh_size_scaling_rows(quick: bool, presets=("preview", "fast", "reference")):
-    """How each preset's whole deforming frame grows with the mesh: the paper's sec. 3.2 frames (30 deg
-    tilt, friction on) at each P1 mesh level, 7 plane waves and about 4000 scatterers in a 1 mm slab (the
+    """How each preset's whole deforming frame grows with the mesh: the paper's sec. 3.2 frames of 1 and 2 mm
+    (30 deg tilt, friction on) at each P1 mesh level, 7 plane waves and about 4000 scatterers in a 1 mm slab (the
     imaging axes' base), with the fitted log-log exponent of seconds against DOFs. Compilation, precompute
     and each level's first tile are warmed before timing (`warm_frames`)."""
     from deformus_ros.bench.effects import warm_frames
@@ -198,7 +198,9 @@ def mesh_size_scaling_rows(quick: bool, presets=("preview", "fast", "reference")
         for level in levels:
             scene = load_scene(default_scene_path(), [f"mesh.level={level}", "acquisition.elevation_slab_mm=1",
                                                       "acquisition.plane_waves=7", "scatterers.density_per_mm3=6"])
-            poses = [p.to_pose() for p in paper_indentation_sequence(scene, frames=3 if quick else 5)[1:]]
+            # its first frame only touches; the linear model inverts elements at 3 mm on the fine mesh and at
+            # 4 mm on the default one (refused)
+            poses = [p.to_pose() for p in paper_indentation_sequence(scene, frames=3)[1:]]
             frames, refused = warm_frames(scene, preset, poses)
             if refused:
                 raise RuntimeError(f"mesh size scaling, {level} mesh, {preset}: {refused[0]}")
