@@ -91,7 +91,8 @@ def run_bench(quick: bool, out_dir: Path) -> int:
     (out_dir / "report.md").write_text("\n".join(report) + "\n")
     (out_dir / "results.json").write_text(json.dumps(results, indent=1, default=float))
     sections.plot_tradeoffs(results, out_dir / "accuracy_vs_time.png")
-    print(f"wrote {out_dir / 'report.md'}, {out_dir / 'results.json'}, {out_dir / 'accuracy_vs_time.png'}")
+    print(f"wrote {out_dir / 'report.md'}, {out_dir / 'results.json'}, {out_dir / 'accuracy_vs_time.png'}, "
+          f"{out_dir / 'cost_scaling.png'}")
     return 0
 
 
