@@ -36,7 +36,7 @@ def test_every_section_has_rows_with_times(report):
     assert pymust[1]["speed-up"] > 1 and pymust[1]["envelope corr. to pymust"] > 0.99
     scaling = {(r["preset"], r["axis"]): r for r in results["sections"]["Cost scaling"]["rows"]}
     assert scaling[("reference", "scatterers")]["fitted exponent"] > 0.5  # its cost is per scatterer
-    # a preview frame's cost is mostly its mechanics, which grows with the mesh (measured: 0.59)
+    # a preview frame's cost is mostly its mechanics, which grows with the mesh (measured: 0.59-0.67)
     assert scaling[("preview", "mesh DOFs")]["fitted exponent"] > 0.3
     assert len(scaling[("preview", "mesh DOFs")]["sizes"].split()) == 2  # coarse and default in --quick
     effects = {r["variant"]: r for r in results["sections"]["Effects"]["rows"]}

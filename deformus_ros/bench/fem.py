@@ -180,7 +180,7 @@ def mesh_level_rows(quick: bool):
 SCALING_LEVELS = ("coarse", "default", "fine")
 
 
-def mesh_size_scaling_rows(quick: bool, presets=("preview", "fast", "reference")):
+def mesh_size_scaling_rows(quick: bool):
     """How each preset's whole deforming frame grows with the mesh: the paper's sec. 3.2 frames of 1 and 2 mm
     (30 deg tilt, friction on) at each P1 mesh level, 7 plane waves and about 4000 scatterers in a 1 mm slab (the
     imaging axes' base), with the fitted log-log exponent of seconds against DOFs. Compilation, precompute
@@ -193,7 +193,7 @@ def mesh_size_scaling_rows(quick: bool, presets=("preview", "fast", "reference")
     from deformus_ros.trajectory import paper_indentation_sequence
     levels = SCALING_LEVELS[:2] if quick else SCALING_LEVELS
     rows, mechanics_share = [], []
-    for preset in presets:
+    for preset in ("preview", "fast", "reference"):
         dofs, seconds = [], []
         for level in levels:
             scene = load_scene(default_scene_path(), [f"mesh.level={level}", "acquisition.elevation_slab_mm=1",
@@ -212,9 +212,8 @@ def mesh_size_scaling_rows(quick: bool, presets=("preview", "fast", "reference")
         rows.append({"preset": preset, "axis": "mesh DOFs", "sizes": " ".join(f"{d:g}" for d in dofs),
                      "s/frame": " ".join(f"{t:.3g}" for t in seconds), "fitted exponent": fitted_exponent(dofs, seconds)})
     return rows, [f"mesh DOFs: whole frames (back-projection, contact, friction, field, deformed scatterers, image) "
-                  f"of the sec. 3.2 sequence at the P1 levels {', '.join(levels)}, medians over its deforming "
-                  "frames. Share of contact, friction and field recovery in them: " + ", ".join(mechanics_share)
-                  + "."]
+                  f"at the P1 levels {', '.join(levels)}, the median of the sec. 3.2 sequence's 1 and 2 mm frames. "
+                  "Share of contact, friction and field recovery in them: " + ", ".join(mechanics_share) + "."]
 
 
 def _print(report: dict) -> None:
