@@ -214,7 +214,6 @@ def _save_contact_sheet(path: Path, result) -> None:
 def _demo_lumens(scene, result, out: Path) -> list[Path]:
     """Each hollow vessel's lumen area under the probe, per frame: printed, `lumen_area.csv` and a plot of
     area against contact force (`lumen_area.png`)."""
-    import numpy as np
     from .lumen import lumen_series, save_lumen_plot, write_lumen_csv
     series = lumen_series(scene, result.frames)
     write_lumen_csv(out / "lumen_area.csv", result.indices, result.frames, series)
@@ -222,7 +221,7 @@ def _demo_lumens(scene, result, out: Path) -> list[Path]:
     def shown(section) -> str:  # a ring that crossed itself or left the mesh has no area: say which
         if section.walls_crossed:
             return "walls crossed"
-        if not np.isfinite(section.area_m2):
+        if section.outside_mesh:
             return "not measured (its ring lies outside the mesh)"
         return f"{100 * section.area_fraction:.0f} %"
 

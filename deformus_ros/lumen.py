@@ -63,6 +63,7 @@ class LumenSection:
     area_m2: float  # NaN where the walls crossed or the boundary lay outside the mesh
     reference_area_m2: float  # the undeformed ring's (the polygon of a circle of the inner radius)
     walls_crossed: bool  # the boundary crosses itself or turned inside out
+    outside_mesh: bool = False  # part of the boundary lies where the field is not known: not measured
 
     @property
     def area_fraction(self) -> float:
@@ -83,7 +84,7 @@ def lumen_section(vessel: HollowCylinder, near_m, displacement_at) -> LumenSecti
     moved = ring if displacement_at is None else ring + displacement_at(ring)
     xy = moved @ plane
     if not np.all(np.isfinite(xy)):
-        return LumenSection(float("nan"), reference, False)
+        return LumenSection(float("nan"), reference, False, outside_mesh=True)
     area = _signed_area(xy)
     crossed = area <= 0 or polygon_crosses_itself(xy)
     return LumenSection(float("nan") if crossed else area, reference, crossed)
