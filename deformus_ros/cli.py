@@ -15,8 +15,8 @@ from .pose import PoseError
 from .scene import SceneError
 
 EXIT_INVALID_INPUT, EXIT_INTERRUPTED = 2, 130
-# 0..3 mm: with friction carried along, the linear model refuses the paper sequence's 4 mm frame (see
-# trajectory.paper_indentation_sequence); --frames 5 shows that refusal
+# 0..3 mm; --frames 5 and 6 add the 4 and 5 mm frames, strained further beyond mechanics.linear_strain_limit
+# (flagged; see trajectory.paper_indentation_sequence)
 DEMO_FRAMES = 4
 CONTACT_SHEET_FRAMES = 6  # a longer demo's sheet shows evenly spaced frames, the last among them
 
@@ -196,7 +196,8 @@ def cmd_demo(args) -> int:
               f"mm^2, max |u| {f.max_displacement_m * 1e3:.2f} mm, strain {f.strain:.2f}"
               f"{' (beyond mechanics.linear_strain_limit)' if f.beyond_linear_limit else ''}"
               f"{', friction incomplete (drag not trustworthy)' if f.friction_incomplete else ''}"
-              f"{f', skin facets {f.facet_penetration_m * 1e3:.2f} mm inside the probe' if facets else ''}, "
+              f"{f', skin facets {f.facet_penetration_m * 1e3:.2f} mm inside the probe' if facets else ''}"
+              f"{f', inverted elements {f.inverted_elements} (det F <= 0)' if f.inverted_elements else ''}, "
               f"stages {', '.join(f.stages)}")
     print(f"{result.summary(len(poses))}; wrote {', '.join(map(str, written))}, {out / 'frames'}/")
     return _sequence_status(result)

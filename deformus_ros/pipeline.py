@@ -27,8 +27,6 @@ from .scene import PRESETS, Scene, SceneError
 
 # A pose whose probe-face centre is further than this from the phantom cannot be a scan of it.
 MAX_DISTANCE_FROM_PHANTOM_M = 0.05
-# The strain is measured over the elements under the contact nodes and this far beyond them.
-STRAIN_REGION_MARGIN_M = 5e-3
 # A frame whose friction stage carried more than this share of its contact nodes without friction (nodes
 # cycling in and out of contact or between stick and slip) has a drag that cannot be trusted: flagged.
 MAX_FRICTIONLESS_SHARE = 0.15
@@ -92,6 +90,7 @@ class Frame:
     beyond_linear_limit: bool = False  # see Deformation.beyond_linear_limit
     friction_incomplete: bool = False  # see Deformation.friction_incomplete
     facet_penetration_m: float = 0.0  # see Deformation.facet_penetration_m
+    inverted_elements: int = 0  # see Deformation.inverted_elements
 
     @property
     def contact_force_norm_n(self) -> float:
@@ -125,6 +124,11 @@ class Deformation:
     # Deepest skin facet centroid inside the probe beyond its chord allowance: the linear contact holds the
     # skin's nodes out of the probe, not the facets between them (0 for the neo-Hookean model, which holds both)
     facet_penetration_m: float = 0.0
+    # Elements turned inside out (det F <= 0). The linear model is refused where its deformation averaged over
+    # 3 mm cubes folds the tissue over, not for these: how many a linear solution inverts under the probe's
+    # rounded corner depends on the mesh (contact.py); reported, not hidden. Always 0 for the neo-Hookean
+    # model, refused otherwise.
+    inverted_elements: int = 0
 
 
 class Simulator:
@@ -197,7 +201,6 @@ class Simulator:
             with timer("fem_precompute"):
                 self.mechanics()
         from .mechanics import ContactError, displacement_at, displacement_bounds_in_box
-        from .mechanics.fields import averaged_principal_strain
         mechanics = self._mechanics
         try:
             contact = self._contact(pose, projection, effects, timer)
@@ -214,18 +217,11 @@ class Simulator:
         def displacement(points_m, location=None):
             return displacement_at(mechanics, field, points_m, location)
 
-        strain = 0.0
-        touching = contact.surface_points_m[contact.active, :2]
-        if field is not None and len(touching):  # (a probe touching between nodes moves nothing)
-            with timer("strain"):
-                strain = averaged_principal_strain(mechanics, field, within_xy_m=(
-                    touching.min(axis=0) - STRAIN_REGION_MARGIN_M, touching.max(axis=0) + STRAIN_REGION_MARGIN_M))
-        linear = "contact_neo_hookean" not in contact.stages
         friction_incomplete = contact.frictionless_nodes > MAX_FRICTIONLESS_SHARE * int(contact.active.sum())
         return Deformation(pose, projection, effects, contact, displacement, max_displacement, inflow,
-                           timer.seconds, strain,
-                           linear and strain > self.scene.mechanics.linear_strain_limit, friction_incomplete,
-                           contact.max_facet_penetration_m)
+                           timer.seconds, contact.strain,
+                           not contact.large_strain and contact.strain > self.scene.mechanics.linear_strain_limit,
+                           friction_incomplete, contact.max_facet_penetration_m, contact.inverted_elements)
 
     def render(self, deformation: "Deformation") -> Frame:
         """The scatterers in view, moved by the deformation, imaged: the frame of `deformation.pose`."""
@@ -274,7 +270,7 @@ class Simulator:
             displacement_at=deformation.displacement_at, strain=deformation.strain,
             beyond_linear_limit=deformation.beyond_linear_limit,
             friction_incomplete=deformation.friction_incomplete,
-            facet_penetration_m=deformation.facet_penetration_m)
+            facet_penetration_m=deformation.facet_penetration_m, inverted_elements=deformation.inverted_elements)
 
     def _scatterers_located(self) -> ScattererCache:
         if self._scatterer_cache is None:

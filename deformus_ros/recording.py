@@ -350,7 +350,9 @@ def frame_diagnostics(frame) -> dict[str, str]:
               # too many contact nodes carried without friction for the frame's drag to be trusted
               "friction_incomplete": str(bool(getattr(frame, "friction_incomplete", False))).lower(),
               # how far the skin between contact nodes cuts into the probe (the linear model holds the nodes)
-              "skin_facet_penetration_mm": f"{getattr(frame, 'facet_penetration_m', 0.0) * 1e3:.4f}"}
+              "skin_facet_penetration_mm": f"{getattr(frame, 'facet_penetration_m', 0.0) * 1e3:.4f}",
+              # elements the linear model turned inside out (det F <= 0), which it is not refused for (contact.py)
+              "inverted_elements": str(int(getattr(frame, "inverted_elements", 0)))}
     if frame.contact_force_n is None:
         values["contact_force_n"] = "none"
     else:

@@ -144,9 +144,11 @@ def paper_indentation_sequence(scene: Scene, frames: int = 5, step_mm: float = 1
     scaled by 1 ± `position_jitter` and its orientation perturbed by up to ± `orientation_jitter_deg` about
     each axis (uniform, fixed seed). Frame 0 just touches (the undeformed reference); frame k is indented
     k steps, so five frames reach 4 mm. With friction carried from frame to frame the touching end drags the
-    skin it holds 1 mm further each frame; by 3.9 mm that shear inverts elements at the fillet's edge in the
-    linear model (min det F -0.09; 0.06 at 3.1 mm; frictionless, or each frame on its own, 0.21 and 0.14), so
-    that frame is refused; `mechanics.model: neo_hookean` (frictionless) solves it. Returned in the phantom frame
+    skin it holds 1 mm further each frame: the linear model's strain under it (averaged over 3 mm cubes) is
+    0.37 at 3.1 mm, 0.52 at 3.9 mm and 0.64 at 5 mm, flagged beyond mechanics.linear_strain_limit, and on the
+    default mesh elements under the touching end invert from 3.9 mm (reported; the frames are refused only
+    where the averaged deformation folds the tissue over); `mechanics.model: neo_hookean` (frictionless)
+    solves it at large strain. Returned in the phantom frame
     (frame_id 'phantom')."""
     from .backprojection import back_project
     rng = np.random.default_rng(seed)

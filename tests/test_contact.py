@@ -196,16 +196,18 @@ def test_too_deep_is_a_clear_error(soft):
     scene, mechanics = soft
     with pytest.raises(contact.ContactError, match="exceeds the limit"):
         solve(scene, mechanics, tilted_pose_mm((0, 0, -20)))
-    # within the depth limit, but a 30 degree probe end pressed in that far folds the elements under it
+    # Within the depth limit, but a 30 degree probe end pressed in that far (13.7 mm) folds the tissue under it
+    # over: det F averaged over 3 mm cubes about -1, strain 1.7.
     pose = tilted_pose_mm((0, 0, -3), 30)
     bp, frictionless = solve(scene, mechanics, pose, friction=None)
     assert frictionless.converged and np.all(np.isfinite(frictionless.surface_displacement_m))
-    assert any("inverts elements" in p for p in frictionless.problems)
-    # With friction on elements turned inside out (det F about -2) the stick-slip iterations need not settle:
-    # the frame is refused all the same, naming the inversion beside the iterations.
+    assert frictionless.averaged_min_det_f < 0 < frictionless.inverted_elements
+    assert any("folds the tissue over" in p for p in frictionless.problems)
+    # With friction on elements turned inside out (det F about -3) the stick-slip iterations need not settle:
+    # the frame is refused all the same, naming the fold beside the iterations.
     bp, result = solve(scene, mechanics, pose)
     assert np.all(np.isfinite(result.surface_displacement_m)) and result.min_det_f < 0
-    with pytest.raises(contact.ContactError, match="inverts elements"):
+    with pytest.raises(contact.ContactError, match="folds the tissue over"):
         result.require_sound()
 
 

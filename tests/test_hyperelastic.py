@@ -7,7 +7,7 @@ import scipy.sparse.linalg as spla
 from deformus_ros.backprojection import back_project
 from deformus_ros.mechanics import assembly as fem
 from deformus_ros.mechanics import contact, large_contact
-from deformus_ros.mechanics.fields import averaged_principal_strain
+from deformus_ros.mechanics.fields import averaged_deformation
 from deformus_ros.mechanics.hyperelastic import neo_hookean
 from deformus_ros.mechanics.mesh import tet_faces
 from deformus_ros.mechanics.volume_patches import volume_patches
@@ -280,8 +280,9 @@ def test_the_strain_measure_reads_a_homogeneous_strain_exactly(coarse):
     _, mechanics = coarse
     field = np.zeros_like(mechanics.points_m)
     field[:, 2] = -0.15 * mechanics.points_m[:, 2]  # 15 % compression along z everywhere
-    assert averaged_principal_strain(mechanics, field) == pytest.approx(0.15, rel=1e-9)
-    assert averaged_principal_strain(mechanics, None) == 0.0
+    strain, det_f = averaged_deformation(mechanics, field)
+    assert strain == pytest.approx(0.15, rel=1e-9) and det_f == pytest.approx(0.85, rel=1e-9)
+    assert averaged_deformation(mechanics, None) == (0.0, 1.0)
 
 
 def test_the_pipeline_runs_the_chosen_model_and_says_so(scene_path):

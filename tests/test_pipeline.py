@@ -299,3 +299,35 @@ def test_every_frame_reports_its_strain_and_flags_a_linear_one_beyond_the_limit(
     values = frame_diagnostics(firm)
     assert values["mechanics_model"] == "linear" and values["beyond_linear_strain_limit"] == "true"
     assert float(values["strain"]) == pytest.approx(firm.strain, abs=1e-4)
+
+
+
+def test_the_linear_model_is_refused_where_it_folds_the_tissue_whatever_the_mesh(scene, scene_path):
+    """Sec. 3.2 with friction carried from frame to frame, and untilted presses, at the coarse and default
+    levels. Elements under the touching end invert at 3.9 mm on the default mesh and not at all on the coarse
+    one (where that happens depends on where the nodes fall); averaged over 3 mm cubes the strain agrees
+    between the two, and the refusal follows det F averaged the same way: both serve the whole sequence
+    (strained beyond the limit, flagged; the inverted elements reported) and 8 mm untilted, and both refuse
+    14 mm, where the linear solution folds the tissue over."""
+    from deformus_ros.recording import frame_diagnostics
+    from deformus_ros.trajectory import paper_indentation_sequence
+    strains, inverted = {}, {}
+    for level in ("coarse", "default"):
+        level_scene = load_scene(scene_path, [f"mesh.level={level}"])
+        sim = Simulator(level_scene, PRESET)
+        sequence = [sim.deform(p.to_pose()) for p in paper_indentation_sequence(level_scene, frames=6)[1:]]
+        strains[level] = np.array([d.strain for d in sequence])
+        inverted[level] = [d.inverted_elements for d in sequence]
+        assert all(d.beyond_linear_limit for d in sequence[1:]) and strains[level][-1] > 0.6
+        sim.forget_contact()
+        pressed = sim.deform(tilted_pose_mm([0, 0, -8]))
+        assert pressed.inverted_elements > 0 and pressed.contact.averaged_min_det_f > 0
+        sim.forget_contact()
+        with pytest.raises(PoseError, match=r"contact: the deformation folds the tissue over \(det F averaged "
+                                            r"over 3 mm cubes -0\.\d+"):
+            sim.deform(tilted_pose_mm([0, 0, -14]))
+    assert inverted["coarse"][3] == 0 < inverted["default"][3]  # the 3.9 mm frame
+    assert np.all(np.abs(strains["coarse"][2:] / strains["default"][2:] - 1) < 0.1)  # 3, 3.9 and 5 mm
+    frame = sim.render(sequence[3])  # the default mesh's 3.9 mm frame
+    assert frame.inverted_elements == inverted["default"][3]
+    assert frame_diagnostics(frame)["inverted_elements"] == str(inverted["default"][3])

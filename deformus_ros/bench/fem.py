@@ -198,8 +198,7 @@ def mesh_size_scaling_rows(quick: bool):
         for level in levels:
             scene = load_scene(default_scene_path(), [f"mesh.level={level}", "acquisition.elevation_slab_mm=1",
                                                       "acquisition.plane_waves=7", "scatterers.density_per_mm3=6"])
-            # its first frame only touches; the linear model inverts elements at 3 mm on the fine mesh and at
-            # 4 mm on the default one (refused)
+            # its first frame only touches; the 1 and 2 mm frames are within the linear model's strain limit
             poses = [p.to_pose() for p in paper_indentation_sequence(scene, frames=3)[1:]]
             frames, refused = warm_frames(scene, preset, poses)
             if refused:

@@ -28,7 +28,7 @@ QUICK_DEPTHS_MM = (0.5, 2)
 def mechanics_model_rows(quick: bool):
     from ..backprojection import back_project
     from ..mechanics import assembly, contact, large_contact
-    from ..mechanics.fields import averaged_principal_strain, displacement_at
+    from ..mechanics.fields import displacement_at
     from ..paths import default_scene_path
     from ..pose import tilted_pose_mm
     from ..scene import load_scene
@@ -58,8 +58,7 @@ def mechanics_model_rows(quick: bool):
             row.update({"linear s/frame": linear[0], "linear force N": result.normal_force_n,
                         "linear vessel dz mm": displacement_at(mechanics, result.point_displacement_m,
                                                                vessel_top)[0, 2] * 1e3,
-                        "linear strain (3 mm avg.)": averaged_principal_strain(mechanics,
-                                                                               result.point_displacement_m)})
+                        "linear strain (3 mm avg.)": result.strain})
         large = _timed(lambda: large_contact.solve_large_contact(mechanics, scene, pose, projection, start),
                        repeats=0)
         if isinstance(large[1], Exception) or large[1][0].problems:

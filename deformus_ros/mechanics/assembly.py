@@ -20,7 +20,7 @@ import scipy.sparse as sp
 
 from ..paths import cache_dir
 from ..scene import Scene
-from .fields import (P2_LOCAL_EDGES, averaged_principal_strain, deformation_gradient_det, displacement_at,
+from .fields import (P2_LOCAL_EDGES, averaged_deformation, deformation_gradient_det, displacement_at,
                      prepare_point_location)
 from .mesh import TetMesh, build_mesh, mesh_key
 from .solver import Factorisation
@@ -167,7 +167,7 @@ def _compile_field_kernels(mechanics: Mechanics) -> None:
     at_rest = np.zeros_like(mechanics.points_m)
     displacement_at(mechanics, at_rest, mechanics.top_points_m[:1])
     deformation_gradient_det(mechanics, at_rest)
-    averaged_principal_strain(mechanics, at_rest, within_xy_m=(np.zeros(2), np.zeros(2)))
+    averaged_deformation(mechanics, at_rest, within_xy_m=(np.zeros(2), np.zeros(2)))
 
 
 def _fem_key(scene: Scene, bottom_support: str, embed_circles_m, refine_half_extent_m) -> str:

@@ -21,8 +21,13 @@ node pulls:
   the face is held from spreading.
 
 Every result carries its status -- converged, the deepest penetration of any top-surface node (inside the
-tile or not, from the recovered field), finite, smallest det F -- and `require_sound` turns a failed check
-into a ContactError that says what failed and by how much. Frames depend only on the pose and the history:
+tile or not, from the recovered field), finite, its strain and smallest det F averaged over 3 mm cubes
+(independent of the mesh), and its inverted elements -- and `require_sound` turns a failed check into a
+ContactError that says what failed and by how much. The linear model is refused where the averaged det F
+folds the tissue over (<= 0), not where a single element inverts: under the probe's rounded corner the
+pointwise strain of the linear solution grows without bound as the mesh is refined, so elements invert from
+about 3 mm on a fine mesh and not at all on a coarse one (`inverted_elements` reports them). A neo-Hookean
+solution must invert no element. Frames depend only on the pose and the history:
 the tile and the starting active set are functions of the pose alone.
 """
 from __future__ import annotations
@@ -41,7 +46,7 @@ from ..pose import Pose
 from ..scene import Friction, Probe
 from .assembly import Mechanics
 from .condensation import TILE_MARGIN_M, ContactTile, compliance_among, contact_tile, restricted_tile
-from .fields import deformation_gradient_det
+from .fields import deformation_gradient_det, deformation_under_contact
 from .friction import ContactHistory, history_after, history_for
 from .skin_points import facet_penetration_m
 
@@ -119,6 +124,16 @@ class ContactResult:
     # contact holds the nodes, so its facets can cut into the probe's fillet; reported with every frame.
     # NaN: not measured (solve_indenter with an indenter other than the probe).
     max_facet_penetration_m: float = float("nan")
+    # grad u averaged over 3 mm cubes under the contact (fields.deformation_under_contact): its largest
+    # principal strain and its smallest det(I + grad u) (<= 0: the linear solution folds the tissue over)
+    strain: float = 0.0
+    averaged_min_det_f: float = 1.0
+    inverted_elements: int = 0  # elements with det F <= 0
+
+    @property
+    def large_strain(self) -> bool:
+        """Solved by the neo-Hookean model (large_contact.py), not the linear one."""
+        return "contact_neo_hookean" in self.stages
 
     def torque_about(self, point_m: np.ndarray) -> np.ndarray:
         """Torque (3,) about `point_m` of the forces the probe exerts on the tissue, applied where the
@@ -140,9 +155,14 @@ class ContactResult:
                          f"(tolerance {PENETRATION_TOLERANCE_M * 1e3:g} mm)")
         if not self.min_contact_pressure_pa >= 0.0:
             found.append(f"a contact node pulls on the probe ({self.min_contact_pressure_pa:.3g} Pa)")
-        if not self.min_det_f > 0.0:
-            found.append(f"the deformation inverts elements (min det F = {self.min_det_f:.3g}) at indentation "
-                         f"{self.indentation_m * 1e3:.2f} mm: beyond the small-strain model")
+        if self.large_strain and not self.min_det_f > 0.0:
+            found.append(f"the deformation inverts {self.inverted_elements} elements (min det F = "
+                         f"{self.min_det_f:.3g}) at indentation {self.indentation_m * 1e3:.2f} mm")
+        if not self.large_strain and not self.averaged_min_det_f > 0.0:
+            found.append(f"the deformation folds the tissue over (det F averaged over 3 mm cubes "
+                         f"{self.averaged_min_det_f:.3g}, strain {self.strain:.3g}) at indentation "
+                         f"{self.indentation_m * 1e3:.2f} mm: beyond the small-strain model "
+                         "(mechanics.model: neo_hookean solves large strain)")
         return found
 
     def require_sound(self) -> None:
@@ -348,7 +368,7 @@ def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, rigid_disp
     field[tile.points] = (state.forces.ravel() @ tile.compliance[loaded]).reshape(-1, 3)  # it is symmetric
     top = mechanics.top_points_m + field[mechanics.top_points]
     gap = indenter.signed_distance(top)
-    min_det_f = float(deformation_gradient_det(mechanics, field).min()) if np.all(np.isfinite(field)) else np.nan
+    det_f = deformation_gradient_det(mechanics, field) if np.all(np.isfinite(field)) else np.full(1, np.nan)
     timings["displacement_field"] = time.perf_counter() - start
 
     def on_tile(values):  # a followed point's value on the whole tile (zero, False elsewhere)
@@ -357,6 +377,9 @@ def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, rigid_disp
         return out
 
     active = on_tile(state.active)
+    start = time.perf_counter()
+    strain, averaged_det_f = deformation_under_contact(mechanics, field, tile.points_m[active])
+    timings["strain"] = time.perf_counter() - start
     area = tile.nodal_area_m2
     # Pressure from the nodal reaction forces per unit (lumped) area; exact for P1 under a uniform pressure,
     # a nodal estimate for P2 (whose consistent vertex loads vanish).
@@ -370,13 +393,15 @@ def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, rigid_disp
         normal_force_n=float(total @ indenter.beam), contact_area_m2=float(area[active].sum()),
         max_penetration_m=float(max(0.0, -gap.min())) if np.all(np.isfinite(gap)) else np.inf,
         min_contact_pressure_pa=float(pressure[active].min()) if active.any() else 0.0,
-        iterations=iterations, converged=converged, min_det_f=min_det_f, stages=tuple(stages),
+        iterations=iterations, converged=converged, min_det_f=float(det_f.min()), stages=tuple(stages),
         stage_seconds=timings, tile=tile, nodal_forces_n=on_tile(state.forces), contact_pressure_pa=pressure,
         active=active, stick=on_tile(state.stick & state.active), contact_normals=on_tile(state.normal),
         surface_displacement_m=surface_displacement, surface_points_m=tile.points_m, point_displacement_m=field,
         history=None if pose is None else history_after(pose, tile.points, tile.points_m, surface_displacement,
                                                         active),
-        frictionless_nodes=int(np.count_nonzero(state.grazing & state.active))), gap, followed.outside
+        frictionless_nodes=int(np.count_nonzero(state.grazing & state.active)), strain=strain,
+        averaged_min_det_f=averaged_det_f,
+        inverted_elements=int(np.count_nonzero(det_f <= 0))), gap, followed.outside
 
 
 def _contact_from_history(indenter, s: _ActiveSet, x: np.ndarray, points: np.ndarray,

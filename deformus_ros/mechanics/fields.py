@@ -286,18 +286,33 @@ def _element_reach(mechanics: Mechanics) -> np.ndarray:
 # Strain is averaged over cubes of this side, so the measure does not grow as the mesh is refined under the
 # probe's rounded corner (where the pointwise strain of a sharp-cornered contact grows without bound).
 STRAIN_AVERAGING_LENGTH_M = 3e-3
+# A contact's strain is measured over the elements under its contact nodes and this far beyond them.
+STRAIN_REGION_MARGIN_M = 5e-3
 
 
-def averaged_principal_strain(mechanics: Mechanics, point_displacement_m: np.ndarray | None,
-                              averaging_length_m: float = STRAIN_AVERAGING_LENGTH_M,
-                              within_xy_m: tuple[np.ndarray, np.ndarray] | None = None) -> float:
-    """The largest principal strain magnitude of the small-strain tensor sym(grad u) averaged (by volume) over
-    any cube of side `averaging_length_m` on a fixed grid (stride half the side) that tissue fills at least
-    half of: a mesh-independent measure of how far a linear solution is from small strain (0.2 = 20 %).
+def deformation_under_contact(mechanics: Mechanics, point_displacement_m: np.ndarray | None,
+                              contact_points_m: np.ndarray) -> tuple[float, float]:
+    """`averaged_deformation` under the contact nodes (K, 3) and STRAIN_REGION_MARGIN_M around them, through
+    the whole depth; (0, 1) without contact nodes (a probe touching between nodes moves nothing)."""
+    if point_displacement_m is None or not len(contact_points_m):
+        return 0.0, 1.0
+    touching = np.asarray(contact_points_m)[:, :2]
+    return averaged_deformation(mechanics, point_displacement_m, within_xy_m=(
+        touching.min(axis=0) - STRAIN_REGION_MARGIN_M, touching.max(axis=0) + STRAIN_REGION_MARGIN_M))
+
+
+def averaged_deformation(mechanics: Mechanics, point_displacement_m: np.ndarray | None,
+                         averaging_length_m: float = STRAIN_AVERAGING_LENGTH_M,
+                         within_xy_m: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[float, float]:
+    """grad u averaged (by volume) over each cube of side `averaging_length_m` on a fixed grid (stride half
+    the side) that tissue fills at least half of; returns the largest principal strain magnitude of its
+    small-strain tensor sym(grad u) and the smallest det(I + grad u). Mesh-independent measures of how far a
+    linear solution is from small strain (0.2 = 20 %) and of whether it folds the tissue over at that scale
+    (det <= 0), where single elements under the probe's rounded corner invert sooner the finer the mesh.
     `within_xy_m` (lower, upper x-y corners): only the elements whose centroid lies above that rectangle,
     through the whole depth (a frame's contact tile: where the probe strains the tissue)."""
     if point_displacement_m is None:
-        return 0.0
+        return 0.0, 1.0
     centroid, volume, nodes, gradient = _centroid_strain_operators(mechanics)
     cell = averaging_length_m / 2
     key = ("strain_cells", cell)
@@ -313,10 +328,11 @@ def averaged_principal_strain(mechanics: Mechanics, point_displacement_m: np.nda
         cells_lower = np.concatenate([np.floor(lower_xy / cell), index[:, 2].min(keepdims=True)]).astype(np.int64)
         cells_upper = np.concatenate([np.floor(upper_xy / cell), index[:, 2].max(keepdims=True)]).astype(np.int64)
     if np.any(cells_upper < cells_lower):
-        return 0.0
-    return float(_largest_cube_strain(centroid, index, lower_xy, upper_xy, cells_lower, cells_upper, nodes,
-                                      gradient, volume, np.ascontiguousarray(point_displacement_m, dtype=float),
-                                      0.5 * averaging_length_m ** 3))
+        return 0.0, 1.0
+    strain, det_f = _cube_deformation(centroid, index, lower_xy, upper_xy, cells_lower, cells_upper, nodes, gradient,
+                                      volume, np.ascontiguousarray(point_displacement_m, dtype=float),
+                                      0.5 * averaging_length_m ** 3)
+    return float(strain), float(det_f)
 
 
 def _centroid_strain_operators(mechanics: Mechanics):
@@ -339,16 +355,16 @@ def _centroid_strain_operators(mechanics: Mechanics):
 
 
 @numba.njit(cache=True)
-def _largest_cube_strain(centroid, index, lower_xy, upper_xy, cells_lower, cells_upper, nodes, gradient, volume,
-                         u, least_tissue_m3):
-    """Volume-averaged strain tensor per cube of 2 x 2 x 2 cells (cells indexed by `index`, per element) of
-    the elements whose centroid lies above the rectangle [lower_xy, upper_xy] (their cells within
+def _cube_deformation(centroid, index, lower_xy, upper_xy, cells_lower, cells_upper, nodes, gradient, volume, u,
+                      least_tissue_m3):
+    """Volume-averaged grad u per cube of 2 x 2 x 2 cells (cells indexed by `index`, per element) of the
+    elements whose centroid lies above the rectangle [lower_xy, upper_xy] (their cells within
     [cells_lower, cells_upper]), over cubes holding at least `least_tissue_m3` of tissue; returns the largest
-    |principal strain|."""
+    |principal strain| of its symmetric part and the smallest det(I + grad u)."""
     shape = np.zeros(3, np.int64)
     for d in range(3):
         shape[d] = cells_upper[d] - cells_lower[d] + 2
-    weighted = np.zeros((shape[0], shape[1], shape[2], 6))
+    weighted = np.zeros((shape[0], shape[1], shape[2], 9))
     filled = np.zeros((shape[0], shape[1], shape[2]))
     grad_u = np.zeros((3, 3))
     for e in range(volume.shape[0]):
@@ -363,15 +379,13 @@ def _largest_cube_strain(centroid, index, lower_xy, upper_xy, cells_lower, cells
         j = index[e, 1] - cells_lower[1]
         k = index[e, 2] - cells_lower[2]
         v = volume[e]
-        weighted[i, j, k, 0] += v * grad_u[0, 0]
-        weighted[i, j, k, 1] += v * grad_u[1, 1]
-        weighted[i, j, k, 2] += v * grad_u[2, 2]
-        weighted[i, j, k, 3] += v * 0.5 * (grad_u[0, 1] + grad_u[1, 0])
-        weighted[i, j, k, 4] += v * 0.5 * (grad_u[0, 2] + grad_u[2, 0])
-        weighted[i, j, k, 5] += v * 0.5 * (grad_u[1, 2] + grad_u[2, 1])
+        for c in range(3):
+            for d in range(3):
+                weighted[i, j, k, 3 * c + d] += v * grad_u[c, d]
         filled[i, j, k] += v
-    largest = 0.0
-    mean = np.zeros(6)
+    largest, smallest_det = 0.0, np.inf
+    mean = np.zeros(9)
+    strain = np.zeros(6)
     for i in range(shape[0] - 1):
         for j in range(shape[1] - 1):
             for k in range(shape[2] - 1):
@@ -386,12 +400,23 @@ def _largest_cube_strain(centroid, index, lower_xy, upper_xy, cells_lower, cells
                 for a in range(2):
                     for b in range(2):
                         for c in range(2):
-                            for t in range(6):
+                            for t in range(9):
                                 mean[t] += weighted[i + a, j + b, k + c, t]
-                for t in range(6):
+                for t in range(9):
                     mean[t] /= tissue
-                largest = max(largest, _largest_symmetric_eigenvalue(mean))
-    return largest
+                strain[0], strain[1], strain[2] = mean[0], mean[4], mean[8]
+                strain[3] = 0.5 * (mean[1] + mean[3])
+                strain[4] = 0.5 * (mean[2] + mean[6])
+                strain[5] = 0.5 * (mean[5] + mean[7])
+                largest = max(largest, _largest_symmetric_eigenvalue(strain))
+                f00, f01, f02 = 1.0 + mean[0], mean[1], mean[2]
+                f10, f11, f12 = mean[3], 1.0 + mean[4], mean[5]
+                f20, f21, f22 = mean[6], mean[7], 1.0 + mean[8]
+                det = f00 * (f11 * f22 - f12 * f21) - f01 * (f10 * f22 - f12 * f20) + f02 * (f10 * f21 - f11 * f20)
+                smallest_det = min(smallest_det, det)
+    if smallest_det == np.inf:  # no cube holds enough tissue
+        smallest_det = 1.0
+    return largest, smallest_det
 
 
 @numba.njit(cache=True)

@@ -49,7 +49,7 @@ from .assembly import Mechanics
 from .condensation import TILE_MARGIN_M, contact_tile
 from .contact import (MAX_TILE_ATTEMPTS, PENETRATION_TOLERANCE_M, ContactError, ContactResult,
                       ProbeIndenter, reachable_region, solve_contact)
-from .fields import deformation_gradient_det
+from .fields import deformation_gradient_det, deformation_under_contact
 from .hyperelastic import NeoHookean, model_for
 from .skin_points import skin_contact_points
 
@@ -510,7 +510,10 @@ class _TileSolver:
         field = u[mechanics.point_dofs]
         area = tile.nodal_area_m2
         pressure = np.einsum("ij,ij->i", forces, normal) / area
-        min_det_f = float(deformation_gradient_det(mechanics, field).min())
+        det_f = deformation_gradient_det(mechanics, field)
+        clock = time.perf_counter()
+        strain, averaged_det_f = deformation_under_contact(mechanics, field, tile.points_m[active])
+        timings["strain"] = time.perf_counter() - clock
         return ContactResult(
             in_contact=True, indentation_m=float(indentation_m), contact_force_n=total,
             normal_force_n=float(total @ indenter.beam), contact_area_m2=float(area[active].sum()),
@@ -518,7 +521,9 @@ class _TileSolver:
             max_facet_penetration_m=float(max(0.0, -point_gap[len(tile.points):].min(initial=np.inf))),
             min_contact_pressure_pa=
             float(pressure[active].min()) if active.any() else 0.0, iterations=iterations, converged=True,
-            min_det_f=min_det_f, stages=tuple(timings), stage_seconds=dict(timings), tile=tile,
+            min_det_f=float(det_f.min()), stages=tuple(timings), stage_seconds=dict(timings), tile=tile,
             nodal_forces_n=forces, contact_pressure_pa=pressure, active=active,
             stick=np.zeros(len(active), dtype=bool), contact_normals=normal, surface_displacement_m=x - tile.points_m,
-            surface_points_m=tile.points_m, point_displacement_m=field)
+            surface_points_m=tile.points_m, point_displacement_m=field,
+            strain=strain, averaged_min_det_f=averaged_det_f,
+            inverted_elements=int(np.count_nonzero(det_f <= 0)))

@@ -184,7 +184,8 @@ class MeshSettings:
 @dataclass(frozen=True)
 class MechanicsModel:
     """Which constitutive model the contact is solved with: `linear` (small strain), `neo_hookean` (large
-    strain), or `auto`: linear while the largest strain of a frame stays below `linear_strain_limit`."""
+    strain), or `auto`: the linear one, a frame strained beyond `linear_strain_limit` flagged (README, "Large
+    deformation": a neo-Hookean frame is too slow to stand in for it)."""
     model: str = "auto"
     linear_strain_limit: float = 0.2  # dimensionless (0.2 = 20 % strain)
 
