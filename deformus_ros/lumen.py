@@ -100,12 +100,13 @@ def write_lumen_csv(path: str | Path, indices: list[int], frames: list, series: 
     with open(path, "w", newline="") as f:
         out = csv.writer(f)
         out.writerow(["frame", "indentation_mm", "force_n"]
-                     + [f"{name}_{column}" for name in series for column in ("area_mm2", "area_fraction", "crossed")])
+                     + [f"{name}_{column}" for name in series
+                        for column in ("area_mm2", "area_fraction", "crossed", "outside_mesh")])
         for k, (index, frame) in enumerate(zip(indices, frames)):
             row = [index, f"{frame.indentation_m * 1e3:.4f}", f"{frame.contact_force_norm_n:.5f}"]
             for sections in series.values():
                 s = sections[k]
-                row += [f"{s.area_m2 * 1e6:.4f}", f"{s.area_fraction:.5f}", int(s.walls_crossed)]
+                row += [f"{s.area_m2 * 1e6:.4f}", f"{s.area_fraction:.5f}", int(s.walls_crossed), int(s.outside_mesh)]
             out.writerow(row)
 
 

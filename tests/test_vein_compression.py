@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import REPO
-from deformus_ros.lumen import lumen_ring, lumen_section, polygon_crosses_itself
+from deformus_ros.lumen import lumen_ring, lumen_section, polygon_crosses_itself, write_lumen_csv
 from deformus_ros.scene import SceneError, load_scene
 from deformus_ros.scene.inclusions import HollowCylinder
 
@@ -54,6 +54,26 @@ def test_walls_that_pass_through_each_other_are_reported_not_measured():
     assert polygon_crosses_itself(square[[0, 1, 3, 2]])  # a bow tie
 
 
+def test_a_ring_that_leaves_the_mesh_is_written_as_outside_it_not_measured(tmp_path):
+    from types import SimpleNamespace
+    tube = _tube()
+    centre = np.asarray(tube.center_m)
+
+    def partly_known(points):  # the mesh ends at the tube's axis: beyond it the field is not known
+        u = np.zeros_like(points)
+        u[points[:, 0] > centre[0]] = np.nan
+        return u
+
+    sections = [lumen_section(tube, centre, None), lumen_section(tube, centre, partly_known)]
+    assert sections[1].outside_mesh and not sections[1].walls_crossed and np.isnan(sections[1].area_m2)
+    frames = [SimpleNamespace(indentation_m=depth, contact_force_norm_n=0.1 * k) for k, depth in enumerate((0, 1e-3))]
+    write_lumen_csv(tmp_path / "lumen.csv", [0, 1], frames, {"tube": sections})
+    with open(tmp_path / "lumen.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["tube_outside_mesh"] for r in rows] == ["0", "1"] and [r["tube_crossed"] for r in rows] == ["0", "0"]
+    assert rows[0]["tube_area_fraction"] == "1.00000" and rows[1]["tube_area_mm2"] == "nan"
+
+
 def test_the_lumen_ring_lies_on_the_inner_wall_across_the_axis_nearest_the_probe():
     tube = _tube(axis=(0.6, 0.8, 0.0))
     points, u, v = lumen_ring(tube, near_m=(5e-3, 2e-3, 0.0))
@@ -93,5 +113,6 @@ def test_the_vein_collapses_under_the_probe_while_the_artery_stays_open(tmp_path
     # the criterion: the vein's lumen falls by at least 80 %, the artery keeps most of its own
     assert vein[-1] <= 0.20 and artery.min() > 0.5
     assert not any(int(r["vein_crossed"]) or int(r["artery_crossed"]) for r in rows)  # no wall passes through
+    assert not any(int(r["vein_outside_mesh"]) or int(r["artery_outside_mesh"]) for r in rows)  # all measured
     for name in ("lumen_area.png", "contact_sheet.png", "demo.mcap", "demo.gif"):
         assert (tmp_path / name).is_file()
