@@ -91,6 +91,7 @@ class Frame:
     friction_incomplete: bool = False  # see Deformation.friction_incomplete
     facet_penetration_m: float = 0.0  # see Deformation.facet_penetration_m
     inverted_elements: int = 0  # see Deformation.inverted_elements
+    averaged_min_det_f: float = 1.0  # see Deformation.averaged_min_det_f
 
     @property
     def contact_force_norm_n(self) -> float:
@@ -129,6 +130,9 @@ class Deformation:
     # rounded corner depends on the mesh (contact.py); reported, not hidden. Always 0 for the neo-Hookean
     # model, refused otherwise.
     inverted_elements: int = 0
+    # The smallest det(I + grad u) of grad u averaged over 3 mm cubes under the contact (1 undeformed; a linear
+    # frame at or below 0 is refused: it folds the tissue over)
+    averaged_min_det_f: float = 1.0
 
 
 class Simulator:
@@ -221,7 +225,8 @@ class Simulator:
         return Deformation(pose, projection, effects, contact, displacement, max_displacement, inflow,
                            timer.seconds, contact.strain,
                            not contact.large_strain and contact.strain > self.scene.mechanics.linear_strain_limit,
-                           friction_incomplete, contact.max_facet_penetration_m, contact.inverted_elements)
+                           friction_incomplete, contact.max_facet_penetration_m, contact.inverted_elements,
+                           contact.averaged_min_det_f)
 
     def render(self, deformation: "Deformation") -> Frame:
         """The scatterers in view, moved by the deformation, imaged: the frame of `deformation.pose`."""
@@ -270,7 +275,8 @@ class Simulator:
             displacement_at=deformation.displacement_at, strain=deformation.strain,
             beyond_linear_limit=deformation.beyond_linear_limit,
             friction_incomplete=deformation.friction_incomplete,
-            facet_penetration_m=deformation.facet_penetration_m, inverted_elements=deformation.inverted_elements)
+            facet_penetration_m=deformation.facet_penetration_m, inverted_elements=deformation.inverted_elements,
+            averaged_min_det_f=deformation.averaged_min_det_f)
 
     def _scatterers_located(self) -> ScattererCache:
         if self._scatterer_cache is None:

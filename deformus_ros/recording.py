@@ -351,8 +351,10 @@ def frame_diagnostics(frame) -> dict[str, str]:
               "friction_incomplete": str(bool(getattr(frame, "friction_incomplete", False))).lower(),
               # how far the skin between contact nodes cuts into the probe (the linear model holds the nodes)
               "skin_facet_penetration_mm": f"{getattr(frame, 'facet_penetration_m', 0.0) * 1e3:.4f}",
-              # elements the linear model turned inside out (det F <= 0), which it is not refused for (contact.py)
-              "inverted_elements": str(int(getattr(frame, "inverted_elements", 0)))}
+              # elements the linear model turned inside out (det F <= 0), which it is not refused for (contact.py),
+              # and det F averaged over 3 mm cubes, which it is refused for at or below 0
+              "inverted_elements": str(int(getattr(frame, "inverted_elements", 0))),
+              "averaged_det_f_min": f"{getattr(frame, 'averaged_min_det_f', 1.0):.4f}"}
     if frame.contact_force_n is None:
         values["contact_force_n"] = "none"
     else:

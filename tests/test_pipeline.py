@@ -330,4 +330,7 @@ def test_the_linear_model_is_refused_where_it_folds_the_tissue_whatever_the_mesh
     assert np.all(np.abs(strains["coarse"][2:] / strains["default"][2:] - 1) < 0.1)  # 3, 3.9 and 5 mm
     frame = sim.render(sequence[3])  # the default mesh's 3.9 mm frame
     assert frame.inverted_elements == inverted["default"][3]
-    assert frame_diagnostics(frame)["inverted_elements"] == str(inverted["default"][3])
+    values = frame_diagnostics(frame)
+    assert values["inverted_elements"] == str(inverted["default"][3])
+    assert float(values["averaged_det_f_min"]) == pytest.approx(sequence[3].averaged_min_det_f, abs=1e-4)
+    assert 0 < sequence[3].averaged_min_det_f < 0.8  # 0.70 measured
