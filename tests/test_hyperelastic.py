@@ -283,6 +283,8 @@ def test_the_strain_measure_reads_a_homogeneous_strain_exactly(coarse):
     strain, det_f = averaged_deformation(mechanics, field)
     assert strain == pytest.approx(0.15, rel=1e-9) and det_f == pytest.approx(0.85, rel=1e-9)
     assert averaged_deformation(mechanics, None) == (0.0, 1.0)
+    field[0] = np.nan  # a field not known somewhere has no measure, not a small one
+    assert np.isnan(averaged_deformation(mechanics, field)).all()
 
 
 def test_the_pipeline_runs_the_chosen_model_and_says_so(scene_path):

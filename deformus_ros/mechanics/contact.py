@@ -158,7 +158,7 @@ class ContactResult:
         if self.large_strain and not self.min_det_f > 0.0:
             found.append(f"the deformation inverts {self.inverted_elements} elements (min det F = "
                          f"{self.min_det_f:.3g}) at indentation {self.indentation_m * 1e3:.2f} mm")
-        if not self.large_strain and not self.averaged_min_det_f > 0.0:
+        if not self.large_strain and self.averaged_min_det_f <= 0.0:  # (NaN: a field not finite, above)
             found.append(f"the deformation folds the tissue over (det F averaged over 3 mm cubes "
                          f"{self.averaged_min_det_f:.3g}, strain {self.strain:.3g}) at indentation "
                          f"{self.indentation_m * 1e3:.2f} mm: beyond the small-strain model "

@@ -360,7 +360,8 @@ def _cube_deformation(centroid, index, lower_xy, upper_xy, cells_lower, cells_up
     """Volume-averaged grad u per cube of 2 x 2 x 2 cells (cells indexed by `index`, per element) of the
     elements whose centroid lies above the rectangle [lower_xy, upper_xy] (their cells within
     [cells_lower, cells_upper]), over cubes holding at least `least_tissue_m3` of tissue; returns the largest
-    |principal strain| of its symmetric part and the smallest det(I + grad u)."""
+    |principal strain| of its symmetric part and the smallest det(I + grad u) (NaN, NaN where grad u is not
+    finite)."""
     shape = np.zeros(3, np.int64)
     for d in range(3):
         shape[d] = cells_upper[d] - cells_lower[d] + 2
@@ -404,6 +405,8 @@ def _cube_deformation(centroid, index, lower_xy, upper_xy, cells_lower, cells_up
                                 mean[t] += weighted[i + a, j + b, k + c, t]
                 for t in range(9):
                     mean[t] /= tissue
+                    if not np.isfinite(mean[t]):  # a field not known here: no measure, not a small one
+                        return np.nan, np.nan
                 strain[0], strain[1], strain[2] = mean[0], mean[4], mean[8]
                 strain[3] = 0.5 * (mean[1] + mean[3])
                 strain[4] = 0.5 * (mean[2] + mean[6])
