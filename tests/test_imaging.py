@@ -196,6 +196,34 @@ def test_uncoupled_elements_neither_transmit_nor_receive(probe, scene, preset):
     assert not silent.envelope.any() and not silent.bmode.any()
 
 
+@pytest.mark.parametrize("preset", ["fast", "preview"])
+def test_scatterers_no_coupled_element_hears_change_no_pixel(probe, scene, preset):
+    """fast and preview compute the transmit field only of the scatterers a coupled element hears (most of
+    a tilted frame's imaging): scatterers beyond every coupled element's aperture, within the others' ranges
+    of depth, elevation and |x|, leave every pixel as it was; heard by a coupled element, they change it."""
+    acq = dataclasses.replace(scene.acquisition, n_plane_waves=3)
+    pos, rc = speckle(np.random.default_rng(13), 400, (-10, 18), (2, 18))
+    far = pos[pos[:, 0] > 5 * MM] * [-1, 1, 1]  # mirrored: 17 mm and more from the coupled end at depth < 18 mm
+    right_end = probe.element_x_m >= 12 * MM
+    heard_alone = imaging.simulate_image(pos, rc, probe, acq, preset, coupled_elements=right_end)
+    with_far = imaging.simulate_image(np.vstack([pos, far]), np.concatenate([rc, rc[pos[:, 0] > 5 * MM]]), probe,
+                                      acq, preset, coupled_elements=right_end)
+    np.testing.assert_array_equal(with_far.envelope, heard_alone.envelope)
+    assert heard_alone.envelope.any()
+    all_coupled = np.ones(probe.n_elements, bool)
+    changed = imaging.simulate_image(np.vstack([pos, far]), np.concatenate([rc, rc[pos[:, 0] > 5 * MM]]), probe,
+                                     acq, preset, coupled_elements=all_coupled)
+    assert np.abs(changed.envelope - imaging.simulate_image(pos, rc, probe, acq, preset).envelope).max() > 0
+    # one coupled element still hears a scatterer at the edge of the aperture the preset receives with
+    from deformus_ros.imaging.fast import FAST_APERTURE_MARGIN_M
+    one = np.zeros(probe.n_elements, bool)
+    one[100] = True
+    depth = 10 * MM
+    reach = depth / (2 * acq.receive_f_number) + (FAST_APERTURE_MARGIN_M if preset == "fast" else 0.0)
+    edge = [[probe.element_x_m[100] + 0.99 * reach, 0.0, depth]]
+    assert imaging.simulate_image(np.array(edge), [1.0], probe, acq, preset, coupled_elements=one).envelope.any()
+
+
 def test_the_beamformer_skips_only_elements_that_received_nothing(probe, small_acq):
     """Skipping the silent elements changes no pixel; skipping one that received changes the image."""
     from deformus_ros.imaging.beamforming import beamform

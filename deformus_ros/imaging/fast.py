@@ -115,10 +115,17 @@ def fast_iq(xd: Transducer, pos, rc, angles, grid: Grid, elevation: bool, f_numb
     reach = (pos[:, 2] / (2 * f_number) if f_number > 0 else np.full(n, np.inf)) + FAST_APERTURE_MARGIN_M
     e_lo = np.searchsorted(xd.element_x, pos[:, 0] - reach, side="left").astype(np.int64)
     e_hi = np.searchsorted(xd.element_x, pos[:, 0] + reach, side="right").astype(np.int64)
+    band = narrow_band_table(xd, pos, angles)
+    # Only the scatterers a coupled element in that aperture hears are sent their transmit field and
+    # deposited: the rest add nothing (in order, so the sums stay bit-identical).
+    coupled_before = np.concatenate([[0], np.cumsum(np.asarray(coupled) != 0)])
+    heard = coupled_before[e_hi] > coupled_before[e_lo]
+    if not heard.any():
+        return np.zeros((n_el, n_ang, grid.n_samples), np.complex64)
+    pos, rc, reach, e_lo, e_hi = pos[heard], rc[heard], reach[heard], e_lo[heard], e_hi[heard]
     widest = float(np.max(reach))
     first = np.searchsorted(pos[:, 0], xd.element_x - widest, side="left").astype(np.int64)
     last = np.searchsorted(pos[:, 0], xd.element_x + widest, side="right").astype(np.int64)
-    band = narrow_band_table(xd, pos, angles)
     tx_weight, tx_delay = plane_wave_transmit(xd, pos, angles, elevation, runs, band)
     tx_weight *= np.where(pos[:, 2] >= 0, rc, 0.0)[:, None] * (1.0 if elevation else xd.element_width)
 

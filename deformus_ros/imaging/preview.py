@@ -109,10 +109,6 @@ def coupling_weight(xd: Transducer, pos, angles, f_number: float, coupled) -> np
     runs = coupled_runs(coupled)
     if not runs:
         return np.zeros(len(pos))
-    depth = np.maximum(np.hypot(pos[:, 2], pos[:, 1]), xd.small_distance)
-    whole = transmit_aperture(xd, pos[:, 0], depth, angles, [(0, len(xd.element_x) - 1)]).sum(axis=1)
-    part = transmit_aperture(xd, pos[:, 0], depth, angles, runs).sum(axis=1)
-    transmit = np.divide(part, whole, out=np.zeros(len(pos), complex), where=np.abs(whole) > 0)
     n_el = len(xd.element_x)
     reach = pos[:, 2] / (2 * f_number) if f_number > 0 else np.full(len(pos), np.inf)
     e_lo = np.searchsorted(xd.element_x, pos[:, 0] - reach, side="left")
@@ -121,7 +117,16 @@ def coupling_weight(xd: Transducer, pos, angles, f_number: float, coupled) -> np
     # a scatterer too shallow for any element's aperture takes the coupling of the element above it
     e_lo, e_hi = np.where(e_hi > e_lo, e_lo, nearest), np.where(e_hi > e_lo, e_hi, nearest + 1)
     count = np.concatenate([[0.0], np.cumsum(coupled)])
-    return transmit * (count[e_hi] - count[e_lo]) / (e_hi - e_lo)
+    receive = (count[e_hi] - count[e_lo]) / (e_hi - e_lo)
+    # The transmit share (Fresnel integrals per transmit, most of a tilted frame's imaging) only of the
+    # scatterers some coupled element hears: the rest echo nothing, whatever reaches them.
+    heard = np.flatnonzero(receive)
+    depth = np.maximum(np.hypot(pos[heard, 2], pos[heard, 1]), xd.small_distance)
+    whole = transmit_aperture(xd, pos[heard, 0], depth, angles, [(0, n_el - 1)]).sum(axis=1)
+    part = transmit_aperture(xd, pos[heard, 0], depth, angles, runs).sum(axis=1)
+    transmit = np.zeros(len(pos), complex)
+    transmit[heard] = np.divide(part, whole, out=np.zeros(len(heard), complex), where=np.abs(whole) > 0)
+    return transmit * receive
 
 
 def preview_image(xd: Transducer, pos, rc, probe, acquisition, angles, elevation, attenuation,
