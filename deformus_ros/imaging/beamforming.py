@@ -5,6 +5,7 @@ the caller says received nothing (an uncoupled element's I/Q is zero): no pixel 
 frame costs in proportion to the elements that touch."""
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from .beamforming_kernels import delay_and_sum
@@ -24,6 +25,8 @@ def beamform(xd: Transducer, iq, grid: Grid, *, rows=slice(None), cols=slice(Non
     rot = np.ascontiguousarray(grid.tx_rotation[:, rows, cols])
     z, x = grid.z[rows], grid.x[cols]
     out = np.empty((len(z), len(x)), np.complex128)
+    threads = numba.get_num_threads()
+    interleaved = np.concatenate([np.arange(t, len(x), threads) for t in range(threads)]).astype(np.int64)
     delay_and_sum(iq, received, grid.t_first, xd.fs, 1 / xd.c, x, z, xd.element_x, tx, rot,
-                  grid.half_aperture[rows], receive_apodization == "hann", 2 * np.pi * xd.fc, out)
+                  grid.half_aperture[rows], receive_apodization == "hann", 2 * np.pi * xd.fc, interleaved, out)
     return out

@@ -11,7 +11,7 @@ import numpy as np
 
 @numba.njit(cache=True, nogil=True, parallel=True)
 def delay_and_sum(iq, received, t0, fs, inv_c, x_px, z_px, x_el, tx_delay, tx_rotation, half_aperture, hann, wc,
-                  out):
+                  columns, out):
     """Coherently compounded delay-and-sum of baseband (I/Q) signals with linear interpolation, as pymust
     DASMTX does for each transmit: out[row, col] = sum_a sum_e w_e exp(i wc tau) IQ_ae(tau),
     tau = tx_delay[a, row, col] + |pixel - element| / c.
@@ -20,12 +20,15 @@ def delay_and_sum(iq, received, t0, fs, inv_c, x_px, z_px, x_el, tx_delay, tx_ro
     with received[e] False adds nothing and is skipped (its I/Q is zero);
     tx_rotation = exp(i wc tx_delay), precomputed per grid so that the inner loop needs no complex
     exponential; half_aperture (H,) receive half-width per row (inf = all elements); hann: Hann weights
-    across the aperture instead of pymust's rectangle. Parallel over columns, one pixel per thread.
+    across the aperture instead of pymust's rectangle. Parallel over columns, one pixel per thread, taken in
+    the order `columns` (a permutation): the threads split that order into equal runs, so an interleaved
+    order shares out the columns under a tilted probe's few receiving elements.
     """
     n_el, n_ang, n_t = iq.shape
     n_rows = z_px.shape[0]
     last = n_t - 2
-    for col in numba.prange(x_px.shape[0]):
+    for j in numba.prange(columns.shape[0]):
+        col = columns[j]
         x = x_px[col]
         tx = np.empty(n_ang)
         rot_re = np.empty(n_ang, dtype=np.float32)

@@ -16,26 +16,27 @@ from .transducer_kernels import band_elevation_factor, sub_element_geometry
 
 @numba.njit(cache=True, nogil=True, parallel=True)
 def receive_and_deposit(buf, tx_samples, tx_weight, samples_per_m, pos, e_lo, e_hi, first, last, x_el, coupled,
-                        sub_offset, k_center, seg_length, small_distance, spreading_power, atten_np_m, elevation,
-                        inv_focus, height, table, dy, r0, dr):
+                        receiving, sub_offset, k_center, seg_length, small_distance, spreading_power, atten_np_m,
+                        elevation, inv_focus, height, table, dy, r0, dr):
     """Echo impulses of every scatterer i on every receive element e_lo[i] <= e < e_hi[i] (the aperture that
     can reach the image), deposited into buf (E, A, T) with 4-point Lagrange weights, so that a later
     convolution with the pulse interpolates them at the fractional delay.
 
     The receive response is SIMUS's at fc: the sub-elements' mean of obliquity x directivity x
     exp((-atten + i k) r) / r^p, times the elevation factor (band magnitude, phase at fc), whose group
-    delay places the echo; an uncoupled element (coupled[e] == 0) receives nothing. The impulse is
+    delay places the echo; only the elements `receiving` (the coupled ones, coupled[e] != 0) receive. The
+    impulse is
     conj(tx_weight[i, a] response) at tx_samples[i, a] + receive path x samples_per_m (in samples of buf).
     The deposit runs in single precision, as buf holds it.
 
     Scatterers are sorted by x; element e visits only first[e] <= i < last[e], those within the widest
-    aperture of it. Parallel over elements: each thread owns buf[e] and adds scatterers in index order."""
+    aperture of it. Parallel over the receiving elements, not the whole array, so that a tilted probe's few
+    coupled elements keep every thread busy: each thread owns buf[e] and adds scatterers in index order."""
     n_el, n_ang, n_t = buf.shape
     n_sub = sub_offset.shape[0]
     one, two, sixth, half = np.float32(1.0), np.float32(2.0), np.float32(1.0 / 6.0), np.float32(0.5)
-    for e in numba.prange(n_el):
-        if coupled[e] == 0.0:
-            continue
+    for j in numba.prange(receiving.shape[0]):
+        e = receiving[j]
         r = np.empty((n_el, n_sub))
         amp = np.empty((n_el, n_sub))
         for i in range(first[e], last[e]):
