@@ -137,7 +137,7 @@ def fast_iq(xd: Transducer, pos, rc, angles, grid: Grid, elevation: bool, f_numb
     buf = np.zeros((n_el, n_ang, n_fft), np.complex64)
     kern.receive_and_deposit(buf, (tx_delay - t0) * xd.fs, tx_weight.astype(np.complex64), xd.fs / xd.c, pos,
                              e_lo, e_hi, first, last,
-                             xd.element_x, np.asarray(coupled, float), np.flatnonzero(coupled).astype(np.int64),
+                             xd.element_x, np.flatnonzero(coupled).astype(np.int64),
                              xd.sub_offset, 2 * np.pi * xd.fc / xd.c,
                              xd.seg_length, xd.small_distance, 1.0 if elevation else 0.5,
                              xd.atten_np_m_hz * xd.fc, elevation, xd.inv_focus, xd.height,

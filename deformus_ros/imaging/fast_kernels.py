@@ -15,7 +15,7 @@ from .transducer_kernels import band_elevation_factor, sub_element_geometry
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def receive_and_deposit(buf, tx_samples, tx_weight, samples_per_m, pos, e_lo, e_hi, first, last, x_el, coupled,
+def receive_and_deposit(buf, tx_samples, tx_weight, samples_per_m, pos, e_lo, e_hi, first, last, x_el,
                         receiving, sub_offset, k_center, seg_length, small_distance, spreading_power, atten_np_m,
                         elevation, inv_focus, height, table, dy, r0, dr):
     """Echo impulses of every scatterer i on every receive element e_lo[i] <= e < e_hi[i] (the aperture that
@@ -24,8 +24,7 @@ def receive_and_deposit(buf, tx_samples, tx_weight, samples_per_m, pos, e_lo, e_
 
     The receive response is SIMUS's at fc: the sub-elements' mean of obliquity x directivity x
     exp((-atten + i k) r) / r^p, times the elevation factor (band magnitude, phase at fc), whose group
-    delay places the echo; only the elements `receiving` (the coupled ones, coupled[e] != 0) receive. The
-    impulse is
+    delay places the echo; only the elements `receiving` (the coupled ones) receive. The impulse is
     conj(tx_weight[i, a] response) at tx_samples[i, a] + receive path x samples_per_m (in samples of buf).
     The deposit runs in single precision, as buf holds it.
 
@@ -50,7 +49,7 @@ def receive_and_deposit(buf, tx_samples, tx_weight, samples_per_m, pos, e_lo, e_
                 response += amp[e, m] * cmath.exp((-atten_np_m + 1j * k_center) * r[e, m])
                 path += r[e, m]
             path /= n_sub
-            response *= coupled[e] / n_sub
+            response *= 1.0 / n_sub
             if elevation:
                 factor, group_path = band_elevation_factor(k_center, pos[i, 1], path, inv_focus, height, table,
                                                            dy, r0, dr)
