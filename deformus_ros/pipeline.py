@@ -115,24 +115,37 @@ class Deformation:
     max_displacement_m: float  # largest |u| near the view
     inflow_m: np.ndarray  # (2, 3) how far tissue moves into the view through each face (lower, upper ends)
     stage_seconds: dict[str, float] = field(default_factory=dict)
-    # Largest principal strain averaged over 3 mm cubes under the contact (mesh-independent; 0.2 = 20 %)
-    strain: float = 0.0
     # A linear solution strained beyond the scene's mechanics.linear_strain_limit: flagged, not hidden
     beyond_linear_limit: bool = False
     # More than MAX_FRICTIONLESS_SHARE of the contact nodes carried without friction: the drag (tangential
     # force, tissue carried along) is not trustworthy; flagged, not hidden
     friction_incomplete: bool = False
-    # Deepest skin facet centroid inside the probe beyond its chord allowance: the linear contact holds the
-    # skin's nodes out of the probe, not the facets between them (0 for the neo-Hookean model, which holds both)
-    facet_penetration_m: float = 0.0
-    # Elements turned inside out (det F <= 0). The linear model is refused where its deformation averaged over
-    # 3 mm cubes folds the tissue over, not for these: how many a linear solution inverts under the probe's
-    # rounded corner depends on the mesh (contact.py); reported, not hidden. Always 0 for the neo-Hookean
-    # model, refused otherwise.
-    inverted_elements: int = 0
-    # The smallest det(I + grad u) of grad u averaged over 3 mm cubes under the contact (1 undeformed; a linear
-    # frame at or below 0 is refused: it folds the tissue over)
-    averaged_min_det_f: float = 1.0
+
+    @property
+    def strain(self) -> float:
+        """Largest principal strain averaged over 3 mm cubes under the contact (mesh-independent; 0.2 = 20 %)."""
+        return 0.0 if self.contact is None else self.contact.strain
+
+    @property
+    def facet_penetration_m(self) -> float:
+        """Deepest skin facet centroid inside the probe beyond its chord allowance: the linear contact holds
+        the skin's nodes out of the probe, not the facets between them (0 for the neo-Hookean model, which
+        holds both)."""
+        return 0.0 if self.contact is None else self.contact.max_facet_penetration_m
+
+    @property
+    def inverted_elements(self) -> int:
+        """Elements turned inside out (det F <= 0). The linear model is refused where its deformation averaged
+        over 3 mm cubes folds the tissue over, not for these: how many a linear solution inverts under the
+        probe's rounded corner depends on the mesh (contact.py); reported, not hidden. Always 0 for the
+        neo-Hookean model, refused otherwise."""
+        return 0 if self.contact is None else self.contact.inverted_elements
+
+    @property
+    def averaged_min_det_f(self) -> float:
+        """The smallest det(I + grad u) of grad u averaged over 3 mm cubes under the contact (1 undeformed; a
+        linear frame at or below 0 is refused: it folds the tissue over)."""
+        return 1.0 if self.contact is None else self.contact.averaged_min_det_f
 
 
 class Simulator:
@@ -223,10 +236,9 @@ class Simulator:
 
         friction_incomplete = contact.frictionless_nodes > MAX_FRICTIONLESS_SHARE * int(contact.active.sum())
         return Deformation(pose, projection, effects, contact, displacement, max_displacement, inflow,
-                           timer.seconds, contact.strain,
+                           timer.seconds,
                            not contact.large_strain and contact.strain > self.scene.mechanics.linear_strain_limit,
-                           friction_incomplete, contact.max_facet_penetration_m, contact.inverted_elements,
-                           contact.averaged_min_det_f)
+                           friction_incomplete)
 
     def render(self, deformation: "Deformation") -> Frame:
         """The scatterers in view, moved by the deformation, imaged: the frame of `deformation.pose`."""

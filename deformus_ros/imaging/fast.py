@@ -106,8 +106,6 @@ def fast_iq(xd: Transducer, pos, rc, angles, grid: Grid, elevation: bool, f_numb
     `reference_spectra`)."""
     n, n_el, n_ang = len(pos), len(xd.element_x), len(angles)
     runs = coupled_runs(coupled)
-    if n == 0 or not runs:
-        return np.zeros((n_el, n_ang, grid.n_samples), np.complex64)
     # sorted by x, each element's scatterers lie in one contiguous, cache-friendly range
     order = np.argsort(pos[:, 0], kind="stable")
     pos, rc = pos[order], rc[order]
@@ -115,13 +113,14 @@ def fast_iq(xd: Transducer, pos, rc, angles, grid: Grid, elevation: bool, f_numb
     reach = (pos[:, 2] / (2 * f_number) if f_number > 0 else np.full(n, np.inf)) + FAST_APERTURE_MARGIN_M
     e_lo = np.searchsorted(xd.element_x, pos[:, 0] - reach, side="left").astype(np.int64)
     e_hi = np.searchsorted(xd.element_x, pos[:, 0] + reach, side="right").astype(np.int64)
-    band = narrow_band_table(xd, pos, angles)
     # Only the scatterers a coupled element in that aperture hears are sent their transmit field and
-    # deposited: the rest add nothing (in order, so the sums stay bit-identical).
+    # deposited: the rest add nothing (in order, so the sums stay bit-identical; the band table still spans
+    # them all). None heard (no scatterer, no coupled element): silence.
     coupled_before = np.concatenate([[0], np.cumsum(np.asarray(coupled) != 0)])
     heard = coupled_before[e_hi] > coupled_before[e_lo]
     if not heard.any():
         return np.zeros((n_el, n_ang, grid.n_samples), np.complex64)
+    band = narrow_band_table(xd, pos, angles)
     pos, rc, reach, e_lo, e_hi = pos[heard], rc[heard], reach[heard], e_lo[heard], e_hi[heard]
     widest = float(np.max(reach))
     first = np.searchsorted(pos[:, 0], xd.element_x - widest, side="left").astype(np.int64)
