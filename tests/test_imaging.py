@@ -374,6 +374,45 @@ def test_fresnel_integrals_match_scipy():
     assert np.max(np.abs(ours - (c + 1j * s))) < 1e-7
 
 
+def test_preview_transmit_share_matches_scipys_fresnel_integrals(probe, scene):
+    """preview's coupled share of each scatterer's transmit, sum over the plane waves of the coupled runs'
+    aperture factor over the whole array's (each the Fresnel integrals across its edges), against the same
+    sums of scipy's Fresnel integrals: two runs coupled (one ending where the array does, sharing that edge),
+    points beside, inside and outside them, from the skin to 20 mm."""
+    import scipy.special
+
+    from deformus_ros.imaging.fast import coupled_runs, run_edges
+    from deformus_ros.imaging.preview import coupling_weight
+    from deformus_ros.imaging.transducer import transducer
+
+    xd = transducer(probe, scene.acquisition)
+    angles = scene.acquisition.steering_angles_rad
+    coupled = np.zeros(probe.n_elements, bool)
+    coupled[20:60] = coupled[90:] = True
+    rng = np.random.default_rng(14)
+    pos = np.column_stack([rng.uniform(-18, 18, 400), np.zeros(400), rng.uniform(0.2, 20, 400)]) * MM
+    # f-number 0: every element receives every point, so the receive share is the coupled fraction
+    ours = coupling_weight(xd, pos, angles, 0.0, coupled)
+    np.testing.assert_array_equal(coupling_weight(xd, pos, angles, 0.0, np.ones(probe.n_elements, bool)), 1.0)
+
+    def fresnel(u):
+        s, c = scipy.special.fresnel(u)
+        return c + 1j * s
+
+    k = 2 * np.pi * xd.fc / xd.c
+    foot = pos[:, :1] - pos[:, 2:] * np.tan(angles)[None, :]
+    scale = np.sqrt(k * np.cos(angles)[None, :] ** 3 / pos[:, 2:] / np.pi)
+
+    def aperture(runs):
+        lo, hi = run_edges(xd, runs)
+        return sum(fresnel((b - foot) * scale) - fresnel((a - foot) * scale) for a, b in zip(lo, hi)).sum(axis=1)
+
+    expected = aperture(coupled_runs(coupled)) / aperture([(0, probe.n_elements - 1)])
+    expected *= coupled.mean()  # the receive share of a point every element hears
+    assert np.max(np.abs(ours - expected)) < 1e-6
+    assert np.ptp(np.abs(expected)) > 0.3  # inside the coupled runs and in their shadow
+
+
 def test_elevation_group_path_is_the_phase_slope(probe, small_acq):
     """The closed-form d(phase)/dk of the elevation factor against a centred difference (+-0.01 % of k),
     wherever the factor is within 20 dB of its in-plane value."""

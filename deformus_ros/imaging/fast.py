@@ -38,21 +38,11 @@ def narrow_band_table(xd: Transducer, pos, angles):
     return band_table(xd, float(np.max(np.abs(pos[:, 1]))), float(np.max(farthest) / np.min(np.cos(angles))))
 
 
-def _run_edges(xd: Transducer, runs):
+def run_edges(xd: Transducer, runs):
     """The aperture edges of each coupled run: pitch / 2 beyond its end elements."""
     lo = np.array([xd.element_x[first] - xd.pitch / 2 for first, _ in runs], float)
     hi = np.array([xd.element_x[last] + xd.pitch / 2 for _, last in runs], float)
     return lo, hi
-
-
-def transmit_aperture(xd: Transducer, x, depth, angles, runs) -> np.ndarray:
-    """The stationary-phase aperture factor (N, A) of each plane wave at lateral x and path depth (N,):
-    the Fresnel integrals across the edges of each coupled run (pitch / 2 beyond its end elements), summed
-    over the runs; 1 + i well inside the insonified zone of the whole array."""
-    out = np.empty((len(x), len(angles)), np.complex128)
-    kern.aperture_factors(np.ascontiguousarray(x, float), np.ascontiguousarray(depth, float),
-                          np.sin(angles), np.cos(angles), 2 * np.pi * xd.fc / xd.c, *_run_edges(xd, runs), out)
-    return out
 
 
 def plane_wave_transmit(xd: Transducer, pos, angles, elevation: bool, runs, band):
@@ -72,7 +62,7 @@ def plane_wave_transmit(xd: Transducer, pos, angles, elevation: bool, runs, band
     arrival = np.empty(field.shape)
     kern.plane_wave_fields(pos[:, 0].copy(), depth, sines, cosines, offsets, sub_arrays, k, xd.pitch,
                            xd.seg_length, 1.0 if elevation else 0.5, xd.atten_np_m_hz * xd.fc, xd.c,
-                           *_run_edges(xd, runs), np.array([xd.element_x[first] for first, _ in runs], float),
+                           *run_edges(xd, runs), np.array([xd.element_x[first] for first, _ in runs], float),
                            np.array([xd.element_x[last] for _, last in runs], float), field, arrival)
     if elevation:
         # the path depends on |angle| only: a symmetric steering range needs half the evaluations

@@ -91,8 +91,11 @@ def fresnel_integrals(x):
 
     |x| < 3: cubic Hermite interpolation of scipy's values on a 1/128 grid, with the exact derivative
     (error < 4e-9); beyond: the asymptotic expansion C = 1/2 + f sin(pi x^2 / 2) - g cos(pi x^2 / 2),
-    S = 1/2 - f cos(pi x^2 / 2) - g sin(pi x^2 / 2), f and g summed until their terms stop falling or
-    drop below 1e-12 (Abramowitz & Stegun 7.3.9, 7.3.10, 7.3.27, 7.3.28). Odd in x."""
+    S = 1/2 - f cos(pi x^2 / 2) - g sin(pi x^2 / 2) (Abramowitz & Stegun 7.3.9, 7.3.10, 7.3.27, 7.3.28),
+    f and g summed to where their terms fall below 1e-12: below |x| = 6 term by term until they stop
+    falling, beyond as polynomials in 1 / (pi x^2)^2 of the degree that reaches it there (most points of a
+    frame are many Fresnel zones from an aperture edge, and a loop with a test per term costs as much as
+    the trigonometry). Odd in x."""
     ax = abs(x)
     if ax < FRESNEL_TABLE_LIMIT:
         where = ax / FRESNEL_TABLE_STEP
@@ -102,8 +105,17 @@ def fresnel_integrals(x):
         t2, t3 = t * t, t * t * t
         value = ((2 * t3 - 3 * t2 + 1) * FRESNEL_TABLE[node] + (t3 - 2 * t2 + t) * h * FRESNEL_SLOPE[node]
                  + (-2 * t3 + 3 * t2) * FRESNEL_TABLE[node + 1] + (t3 - t2) * h * FRESNEL_SLOPE[node + 1])
+        return value if x >= 0 else -value
+    w = math.pi * ax * ax
+    q = 1.0 / (w * w)
+    # the terms' coefficients are (4n - 1)!! for f and (4n + 1)!! for g, alternating in sign
+    if ax >= 12.0:  # the third terms are below 1.3e-12 here
+        f_sum = 1.0 + q * (-3.0 + q * 105.0)
+        g_sum = 1.0 + q * (-15.0 + q * 945.0)
+    elif ax >= 6.0:  # the seventh terms are below 2e-12 here
+        f_sum = 1.0 + q * (-3.0 + q * (105.0 + q * (-10395.0 + q * (2027025.0 + q * -654729075.0))))
+        g_sum = 1.0 + q * (-15.0 + q * (945.0 + q * (-135135.0 + q * (34459425.0 + q * -13749310575.0))))
     else:
-        inv_w2 = 1.0 / (math.pi * ax * ax) ** 2
         f_sum, g_sum = 0.0, 0.0
         f_term, g_term = 1.0, 1.0
         n = 0
@@ -111,17 +123,16 @@ def fresnel_integrals(x):
             f_sum += f_term
             g_sum += g_term
             n += 1
-            # the next odd factors of 1 3 5 ... (4n - 1) and of 1 3 5 ... (4n + 1)
-            f_next = -f_term * (4 * n - 3) * (4 * n - 1) * inv_w2
-            g_next = -g_term * (4 * n - 1) * (4 * n + 1) * inv_w2
+            f_next = -f_term * (4 * n - 3) * (4 * n - 1) * q
+            g_next = -g_term * (4 * n - 1) * (4 * n + 1) * q
             if abs(f_next) >= abs(f_term) or abs(f_next) < 1e-12:
                 break
             f_term, g_term = f_next, g_next
-        f = f_sum / (math.pi * ax)
-        g = g_sum / (math.pi * math.pi * ax * ax * ax)
-        z = 0.5 * math.pi * ax * ax
-        sin_z, cos_z = math.sin(z), math.cos(z)
-        value = complex(0.5 + f * sin_z - g * cos_z, 0.5 - f * cos_z - g * sin_z)
+    f = f_sum / (math.pi * ax)
+    g = g_sum / (w * math.pi * ax)
+    z = 0.5 * w
+    sin_z, cos_z = math.sin(z), math.cos(z)
+    value = complex(0.5 + f * sin_z - g * cos_z, 0.5 - f * cos_z - g * sin_z)
     return value if x >= 0 else -value
 
 
@@ -136,14 +147,6 @@ def aperture_factor(x, depth, sine, cosine, k, run_lo, run_hi):
     for r in range(run_lo.shape[0]):
         total += fresnel_integrals((run_hi[r] - foot) * scale) - fresnel_integrals((run_lo[r] - foot) * scale)
     return total
-
-
-@numba.njit(cache=True, nogil=True, parallel=True)
-def aperture_factors(x, depth, sines, cosines, k, run_lo, run_hi, out):
-    """aperture_factor for every point (N,) and transmit (A,) -> out (N, A)."""
-    for i in numba.prange(x.shape[0]):
-        for a in range(sines.shape[0]):
-            out[i, a] = aperture_factor(x[i], depth[i], sines[a], cosines[a], k, run_lo, run_hi)
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)

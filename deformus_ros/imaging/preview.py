@@ -18,9 +18,9 @@ import scipy.fft
 
 from ..scene import Acquisition, Probe
 from .beamforming import beamform
-from .fast import coupled_runs, fast_iq, transmit_aperture
+from .fast import coupled_runs, fast_iq, run_edges
 from .grid import image_grid
-from .preview_kernels import bin_on_psf_strips, path_and_weight
+from .preview_kernels import bin_on_psf_strips, path_and_weight, transmit_shares
 from .transducer import Transducer, band_table, transducer, worker_threads
 from .transducer_kernels import elevation_factors
 
@@ -122,10 +122,14 @@ def coupling_weight(xd: Transducer, pos, angles, f_number: float, coupled) -> np
     # scatterers some coupled element hears: the rest echo nothing, whatever reaches them.
     heard = np.flatnonzero(receive)
     depth = np.maximum(np.hypot(pos[heard, 2], pos[heard, 1]), xd.small_distance)
-    whole = transmit_aperture(xd, pos[heard, 0], depth, angles, [(0, n_el - 1)]).sum(axis=1)
-    part = transmit_aperture(xd, pos[heard, 0], depth, angles, runs).sum(axis=1)
+    lo, hi = run_edges(xd, [(0, n_el - 1)] + runs)  # the whole array's edges first
+    edges, which = np.unique(np.concatenate([lo, hi]), return_inverse=True)
+    which_lo, which_hi = which[:len(lo)], which[len(lo):]
     transmit = np.zeros(len(pos), complex)
-    transmit[heard] = np.divide(part, whole, out=np.zeros(len(heard), complex), where=np.abs(whole) > 0)
+    shares = np.empty(len(heard), complex)
+    transmit_shares(pos[heard, 0].copy(), depth, np.sin(angles), np.cos(angles), 2 * np.pi * xd.fc / xd.c, edges,
+                    which_lo[0], which_hi[0], which_lo[1:].copy(), which_hi[1:].copy(), shares)
+    transmit[heard] = shares
     return transmit * receive
 
 

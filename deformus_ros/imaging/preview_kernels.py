@@ -6,6 +6,8 @@ import math
 import numba
 import numpy as np
 
+from .fast_kernels import fresnel_integrals
+
 
 @numba.njit(cache=True, nogil=True, parallel=True)
 def path_and_weight(positions, reflectivity, kc, small_distance):
@@ -43,3 +45,27 @@ def bin_on_psf_strips(u, v, kz, weight, strip_first, strips):
             strips[k, r, iv + 1] += w * (1 - fu) * fv
             strips[k, r + 1, iv] += w * fu * (1 - fv)
             strips[k, r + 1, iv + 1] += w * fu * fv
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def transmit_shares(x, depth, sines, cosines, k, edges, whole_lo, whole_hi, run_lo, run_hi, out):
+    """The coupled share of each point's transmit (N,), averaged over the plane waves (sines, cosines):
+    sum_a part_a / sum_a whole_a, whole_a the stationary-phase aperture factor of the whole array and part_a
+    that of its coupled runs, each the Fresnel integrals across its edges (`fast.plane_wave_transmit`).
+    `edges` are the distinct aperture edges, x metres; the whole array's are edges[whole_lo], edges[whole_hi],
+    run r's edges[run_lo[r]], edges[run_hi[r]]. A run that ends where the array does shares that edge's
+    Fresnel integral with the whole array's, so each distinct edge is evaluated once per point and wave.
+    A point whose whole-array factor sums to 0 gets 0."""
+    n_edges = edges.shape[0]
+    for i in numba.prange(x.shape[0]):
+        fresnel = np.empty(n_edges, np.complex128)
+        whole, part = 0j, 0j
+        for a in range(sines.shape[0]):
+            foot = x[i] - depth[i] * sines[a] / cosines[a]
+            scale = math.sqrt(k * cosines[a] ** 3 / depth[i] / math.pi)
+            for e in range(n_edges):
+                fresnel[e] = fresnel_integrals((edges[e] - foot) * scale)
+            whole += fresnel[whole_hi] - fresnel[whole_lo]
+            for r in range(run_lo.shape[0]):
+                part += fresnel[run_hi[r]] - fresnel[run_lo[r]]
+        out[i] = part / whole if abs(whole) > 0 else 0j
