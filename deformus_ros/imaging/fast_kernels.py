@@ -106,8 +106,8 @@ def fresnel_integrals(x):
         value = ((2 * t3 - 3 * t2 + 1) * FRESNEL_TABLE[node] + (t3 - 2 * t2 + t) * h * FRESNEL_SLOPE[node]
                  + (-2 * t3 + 3 * t2) * FRESNEL_TABLE[node + 1] + (t3 - t2) * h * FRESNEL_SLOPE[node + 1])
         return value if x >= 0 else -value
-    w = math.pi * ax * ax
-    q = 1.0 / (w * w)
+    inv_w = 1.0 / (math.pi * ax * ax)  # the one division: 1 / (pi x) = x inv_w
+    q = inv_w * inv_w
     # the terms' coefficients are (4n - 1)!! for f and (4n + 1)!! for g, alternating in sign
     if ax >= 12.0:  # the third terms are below 1.3e-12 here
         f_sum = 1.0 + q * (-3.0 + q * 105.0)
@@ -128,9 +128,9 @@ def fresnel_integrals(x):
             if abs(f_next) >= abs(f_term) or abs(f_next) < 1e-12:
                 break
             f_term, g_term = f_next, g_next
-    f = f_sum / (math.pi * ax)
-    g = g_sum / (w * math.pi * ax)
-    z = 0.5 * w
+    f = f_sum * ax * inv_w
+    g = g_sum * ax * inv_w * inv_w
+    z = 0.5 * math.pi * ax * ax
     sin_z, cos_z = math.sin(z), math.cos(z)
     value = complex(0.5 + f * sin_z - g * cos_z, 0.5 - f * cos_z - g * sin_z)
     return value if x >= 0 else -value

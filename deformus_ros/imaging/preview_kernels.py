@@ -57,12 +57,15 @@ def transmit_shares(x, depth, sines, cosines, k, edges, whole_lo, whole_hi, run_
     Fresnel integral with the whole array's, so each distinct edge is evaluated once per point and wave.
     A point whose whole-array factor sums to 0 gets 0."""
     n_edges = edges.shape[0]
+    tangents = sines / cosines
+    curvatures = k / math.pi * cosines ** 3
     for i in numba.prange(x.shape[0]):
         fresnel = np.empty(n_edges, np.complex128)
         whole, part = 0j, 0j
+        inv_depth = 1.0 / depth[i]
         for a in range(sines.shape[0]):
-            foot = x[i] - depth[i] * sines[a] / cosines[a]
-            scale = math.sqrt(k * cosines[a] ** 3 / depth[i] / math.pi)
+            foot = x[i] - depth[i] * tangents[a]
+            scale = math.sqrt(curvatures[a] * inv_depth)
             for e in range(n_edges):
                 fresnel[e] = fresnel_integrals((edges[e] - foot) * scale)
             whole += fresnel[whole_hi] - fresnel[whole_lo]
