@@ -50,7 +50,7 @@ class NeoHookean:
     patch_dof_first: np.ndarray  # (N + 1,) patch p's DOFs are patch_dofs[patch_dof_first[p]:...[p + 1]]
     patch_dofs: np.ndarray
     local_dofs: np.ndarray  # (M, 3 n_local) each element DOF's position in its patch's DOFs
-    patch_volume: bool  # lambda term on each patch's volume ratio (P1); False: per quadrature point (P2)
+    patch_volume: bool  # lambda term on each patch's volume ratio (P1, a patch of several elements); False: per point
     indptr: np.ndarray  # CSR pattern of the tangent (all DOFs, fixed ones included)
     indices: np.ndarray
     scatter_first: np.ndarray  # (N + 1,) patch p's (D_p x D_p) block goes to data[scatter[scatter_first[p]:..]]
@@ -80,13 +80,19 @@ def neo_hookean(points_m: np.ndarray, element_points: np.ndarray, point_dofs: np
     point's x, y, z DOF, per-element Young's modulus and Poisson ratio (the linear model's mu, lambda), and
     each element's volume patch (None: each its own; P1 only)."""
     young, poisson = np.asarray(young_pa, dtype=float), np.asarray(poisson, dtype=float)
+    if order != 1 and element_patch is not None and len(np.unique(element_patch)) != len(element_patch):
+        raise ValueError("element_patch: volume patches are for linear tetrahedra (order 1)")
+    element_points = np.asarray(element_points)
+    patch = np.arange(len(element_points)) if element_patch is None else np.asarray(element_patch, np.int64)
+    # The model numbers its elements patch by patch, in space order (`_in_space_order`).
+    patch = _in_space_order(patch, points_m[element_points[:, :4]].mean(axis=1))
+    in_order = np.argsort(patch, kind="stable")
+    element_points, young, poisson, patch = element_points[in_order], young[in_order], poisson[in_order], patch[in_order]
     grad_bary, volume = barycentric_gradients(points_m, element_points)
     if order == 1:
         gradients = grad_bary[:, None]
         weights = volume[:, None]
     else:
-        if element_patch is not None and len(np.unique(element_patch)) != len(element_patch):
-            raise ValueError("element_patch: volume patches are for linear tetrahedra (order 1)")
         rule = np.full((4, 4), _P2_RULE_B) + np.eye(4) * (_P2_RULE_A - _P2_RULE_B)
         per_point = []
         for bary in rule:
@@ -99,8 +105,7 @@ def neo_hookean(points_m: np.ndarray, element_points: np.ndarray, point_dofs: np
         weights = np.repeat(volume[:, None] / 4, 4, axis=1)
     element_dofs = point_dofs[element_points].reshape(len(element_points), -1).astype(np.int64)
     n_dofs = int(point_dofs.max()) + 1
-    patch = np.arange(len(element_points)) if element_patch is None else np.asarray(element_patch, np.int64)
-    patch_elements = np.argsort(patch, kind="stable")
+    patch_elements = np.arange(len(element_points))
     patch_first = np.searchsorted(patch[patch_elements], np.arange(patch.max() + 2))
     patch_dof_first, patch_dofs, local_dofs = _patch_dofs(element_dofs, patch_first, patch_elements)
     indptr, indices = _pattern_rows(patch_dof_first, patch_dofs, n_dofs)
@@ -110,6 +115,26 @@ def neo_hookean(points_m: np.ndarray, element_points: np.ndarray, point_dofs: np
     return NeoHookean(n_dofs, element_dofs, np.ascontiguousarray(gradients), np.ascontiguousarray(weights),
                       mu, lam, patch_first, patch_elements, patch_dof_first, patch_dofs, local_dofs,
                       order == 1, indptr, indices, scatter_first, scatter)
+
+
+def _in_space_order(patch: np.ndarray, centroids_m: np.ndarray) -> np.ndarray:
+    """The patches (M,) renumbered along a Morton curve through their centroids (each element's centroid
+    (M x 3); a patch's, the mean of its elements'): the assembly adds each patch's block into the rows of
+    its nodes, and the mesher's node numbers put one element's rows far apart (half the mesh, median), so
+    patches taken in space order find those rows still in cache (the tangent's assembly 2x faster on the
+    default mesh); the model stores its elements in that order, so that their own arrays are read in turn."""
+    n_patches = int(patch.max()) + 1
+    centre = np.stack([np.bincount(patch, centroids_m[:, c], n_patches) for c in range(3)], axis=1)
+    centre /= np.bincount(patch, minlength=n_patches)[:, None]
+    low, high = centre.min(axis=0), centre.max(axis=0)
+    cells = np.minimum(((centre - low) / np.maximum(high - low, 1e-30) * 1024).astype(np.int64), 1023)
+    code = np.zeros(n_patches, np.int64)
+    for bit in range(10):  # interleave the bits of the x, y, z cells
+        for axis in range(3):
+            code |= ((cells[:, axis] >> bit) & 1) << (3 * bit + axis)
+    rank = np.empty(n_patches, np.int64)
+    rank[np.argsort(code, kind="stable")] = np.arange(n_patches)
+    return rank[patch]
 
 
 def model_for(mechanics, scene) -> NeoHookean:
@@ -220,16 +245,22 @@ def _assemble(u, model: NeoHookean, force, data, tangent):
 
 @numba.njit(cache=True, parallel=True)
 def _assemble_parts(u, bounds, force, data, tangent, arrays):
-    part_force = np.zeros((ASSEMBLY_PARTS, len(force)))
-    part_data = np.zeros((ASSEMBLY_PARTS, len(data)))
+    # The first part adds straight into the (zeroed) outputs, the others into their own, added after in
+    # part order: the sums of one buffer per part, without two of the tangent's size to zero and add.
+    later_force = np.zeros((ASSEMBLY_PARTS - 1, len(force)))
+    later_data = np.zeros((ASSEMBLY_PARTS - 1, len(data)))
     part_energy = np.zeros(ASSEMBLY_PARTS)
     part_min_j = np.full(ASSEMBLY_PARTS, np.inf)
     for part in numba.prange(ASSEMBLY_PARTS):
-        part_energy[part], part_min_j[part] = _assemble_range(
-            bounds[part], bounds[part + 1], u, part_force[part], part_data[part], tangent, arrays)
-    for part in range(ASSEMBLY_PARTS):
-        force += part_force[part]
-        data += part_data[part]
+        if part == 0:
+            part_energy[part], part_min_j[part] = _assemble_range(
+                bounds[part], bounds[part + 1], u, force, data, tangent, arrays)
+        else:
+            part_energy[part], part_min_j[part] = _assemble_range(
+                bounds[part], bounds[part + 1], u, later_force[part - 1], later_data[part - 1], tangent, arrays)
+    for part in range(ASSEMBLY_PARTS - 1):
+        force += later_force[part]
+        data += later_data[part]
     return np.sum(part_energy), np.min(part_min_j)
 
 
@@ -256,6 +287,9 @@ def _assemble_range(first, last, u, force, data, tangent, arrays):
         volume_block[:size, :size] = 0.0
         volume_gradient[:size] = 0.0
         reference_volume, deformed_volume, inverted = 0.0, 0.0, False
+        # A patch of one P1 element: its volume ratio is its det F, and the lambda term the point's own
+        # (the same energy, force and tangent, without the patch's volume terms).
+        on_volume = patch_volume and patch_first[p + 1] - patch_first[p] > 1
         for slot in range(patch_first[p], patch_first[p + 1]):
             e = patch_elements[slot]
             local = local_dofs[e]
@@ -293,7 +327,7 @@ def _assemble_range(first, last, u, force, data, tangent, arrays):
                 energy += w * (0.5 * m_e * (trace_c - 3.0) - m_e * log_j)
                 # Where the lambda term is the quadrature point's own, it is added here with the mu terms
                 # (coefficient l_e); where it is the patch's, the point adds to the patch's volume terms.
-                l_point = 0.0 if patch_volume else l_e
+                l_point = 0.0 if on_volume else l_e
                 energy += w * 0.5 * l_point * log_j * log_j
                 # h_a = F^-T grad N_a: the spatial gradient of N_a; it carries every F^-T term of P and the tangent.
                 for a in range(n_local):
@@ -303,7 +337,7 @@ def _assemble_range(first, last, u, force, data, tangent, arrays):
                     for i in range(3):
                         fg = f[i, 0] * g[a, 0] + f[i, 1] * g[a, 1] + f[i, 2] * g[a, 2]
                         block_force[local[3 * a + i]] += w * (m_e * fg + (l_point * log_j - m_e) * h[a, i])
-                if patch_volume:
+                if on_volume:
                     reference_volume += w
                     deformed_volume += w * det
                     for a in range(n_local):
@@ -323,12 +357,12 @@ def _assemble_range(first, last, u, force, data, tangent, arrays):
                                 if i == k:
                                     value += m_e * gg
                                 block[ra, rb] += w * value
-                                if patch_volume:
+                                if on_volume:
                                     volume_block[ra, rb] += w * det * (h[a, i] * h[b, k] - h[a, k] * h[b, i])
         if inverted:
             energy = np.inf
             continue
-        if patch_volume:
+        if on_volume:
             # W = V lambda/2 (ln J_P)^2 with J_P = deformed / reference volume, d(deformed volume)/du = s.
             l_p = lam[patch_elements[patch_first[p]]]
             ratio = deformed_volume / reference_volume
