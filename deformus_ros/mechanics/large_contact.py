@@ -337,23 +337,33 @@ class _TileSolver:
         residual_tolerance = RESIDUAL_TOLERANCE if final else INTERMEDIATE_RESIDUAL_TOLERANCE
         penetration_tolerance = PENETRATION_TOLERANCE_M if final else INTERMEDIATE_PENETRATION_M
         multiplier, violation = pressure_n.copy(), np.inf
+        # While the multipliers are still far off, minimising for them to the last digit is wasted: each
+        # minimisation is as accurate as the gaps are closed (an inexact augmented Lagrangian), and the
+        # multipliers that close them are minimised to `residual_tolerance` once more before they count.
+        inner_tolerance = max(residual_tolerance, INTERMEDIATE_RESIDUAL_TOLERANCE)
         for _ in range(MAX_MULTIPLIER_UPDATES):
-            u = self._minimise(indenter, u, multiplier, residual_tolerance)
+            u = self._minimise(indenter, u, multiplier, inner_tolerance)
             gap, _ = self._gaps(indenter, self._contact_positions(u))
             pressure_n = np.maximum(multiplier - self.penalty_n_m * gap, 0.0)
             off_surface = (pressure_n > 0) & (np.abs(gap) > penetration_tolerance)
+            settled = not (off_surface.any() or (gap < -penetration_tolerance).any())
+            if settled and inner_tolerance > residual_tolerance:
+                inner_tolerance = residual_tolerance
+                continue
             last_violation, violation = violation, max(float(np.abs(gap[pressure_n > 0]).max(initial=0.0)),
                                                        float(-gap.min()))
             if violation > PENALTY_GROWTH_TRIGGER * last_violation:
                 # Where the tissue under the probe is much stiffer than at the skin (a stiff inclusion close
                 # below), the gaps shrink slowly: a stiffer penalty speeds them up.
                 self.penalty_n_m = min(self.penalty_n_m * PENALTY_FACTOR, self.max_penalty_n_m)
-            if not (off_surface.any() or (gap < -penetration_tolerance).any()):
+            if settled:
                 unloaded_gap, _ = self._gaps(indenter, self._contact_positions(np.zeros_like(u)))
                 if not pressure_n.any() and (unloaded_gap >= -penetration_tolerance).all():
                     u = np.zeros_like(u)  # nothing loads the tissue: its stress-free state, exactly
                 return u, pressure_n
             multiplier = pressure_n
+            inner_tolerance = float(np.clip(residual_tolerance * violation / penetration_tolerance,
+                                            residual_tolerance, inner_tolerance))
         raise ContactError(f"neo-Hookean contact: the contact forces did not settle in {MAX_MULTIPLIER_UPDATES} "
                            f"multiplier updates (gap up to {np.abs(gap[pressure_n > 0]).max(initial=0) * 1e3:.2g} "
                            "mm at a loaded node)")
