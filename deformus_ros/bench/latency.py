@@ -5,6 +5,7 @@ them. Latency = arrival of the image here - the pose's header.stamp (set from th
 is published). Drop rate = poses the node dropped (realtime: replaced before simulated) / poses received.
 
     .venv/bin/python -m deformus_ros.bench.latency [--quick] [--seconds S] [--simulator module:callable]
+        [--set mesh.level=coarse ...]
 """
 from __future__ import annotations
 
@@ -25,7 +26,8 @@ TARGET_HZ = 10.0
 
 
 def run(quick: bool = False, seconds: float | None = None, simulator: str = "deformus_ros.pipeline:Simulator",
-        preset: str = "preview", startup_timeout_s: float = 600.0, pipeline: bool = True) -> dict:
+        preset: str = "preview", startup_timeout_s: float = 600.0, pipeline: bool = True,
+        scene_overrides: tuple[str, ...] = ()) -> dict:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseStamped
@@ -45,6 +47,8 @@ def run(quick: bool = False, seconds: float | None = None, simulator: str = "def
     node_cmd = [str(Path(sys.executable).parent / "deformus_node"), "--mode", "realtime", "--preset", preset,
                 "--ros-args", "-p", f"simulator:={simulator}", "-p", "markers:=false",
                 "-p", f"pipeline:={'true' if pipeline else 'false'}"]
+    if scene_overrides:
+        node_cmd[-2:-2] = ["-p", "scene_overrides:=[" + ", ".join(f"'{o}'" for o in scene_overrides) + "]"]
     node = subprocess.Popen(node_cmd, env=dict(env, ROS_LOG_DIR=log_dir), stdout=subprocess.DEVNULL,
                             stderr=open(Path(log_dir) / "node.log", "w"))
     saved = {k: os.environ.get(k) for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")}
@@ -113,7 +117,8 @@ def run(quick: bool = False, seconds: float | None = None, simulator: str = "def
     dropped = int(final["poses_dropped"]) - int(counts_at_start.get("poses_dropped", 0))
     rate_hz = len(measured) / seconds
     return {
-        "preset": preset, "mode": "realtime", "pipeline": pipeline, "pose_rate_hz": POSE_HZ, "seconds": seconds,
+        "preset": preset, "scene_overrides": " ".join(scene_overrides) or "-", "mode": "realtime",
+        "pipeline": pipeline, "pose_rate_hz": POSE_HZ, "seconds": seconds,
         "cpu_count": os.cpu_count(), "images": len(measured), "image_rate_hz": round(rate_hz, 2),
         "latency_p50_ms": round(float(np.percentile(latency_ms, 50)), 1) if len(latency_ms) else None,
         "latency_p95_ms": round(float(np.percentile(latency_ms, 95)), 1) if len(latency_ms) else None,
@@ -129,10 +134,12 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="8 s of streaming instead of 30 s")
     parser.add_argument("--seconds", type=float)
     parser.add_argument("--preset", default="preview")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="scene override for the node (its scene_overrides), e.g. mesh.level=coarse")
     parser.add_argument("--simulator", default="deformus_ros.pipeline:Simulator",
                         help="module:callable building the simulator (e.g. a fake, to time the ROS path alone)")
     args = parser.parse_args(argv)
-    result = run(args.quick, args.seconds, args.simulator, args.preset)
+    result = run(args.quick, args.seconds, args.simulator, args.preset, scene_overrides=tuple(args.set))
     print(json.dumps(result, indent=2))
     return 0 if result["meets_target"] else 1
 

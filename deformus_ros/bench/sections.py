@@ -240,13 +240,15 @@ def paper_fig_4(quick: bool):
 
 def latency(quick: bool):
     from .latency import run
-    keys = ("preset", "mode", "pipeline", "pose_rate_hz", "image_rate_hz", "latency_p50_ms", "latency_p95_ms",
-            "drop_rate", "poses_received", "poses_dropped")
+    keys = ("preset", "scene_overrides", "mode", "pipeline", "pose_rate_hz", "image_rate_hz", "latency_p50_ms",
+            "latency_p95_ms", "drop_rate", "poses_received", "poses_dropped")
     results = [run(quick, pipeline=pipeline) for pipeline in (True, False)]
+    results.append(run(quick, scene_overrides=("mesh.level=coarse",)))
     return [{k: r[k] for k in keys} for r in results], [
         "The node as its own process (console script), tracker and viewer in the bench process, "
         f"{results[0]['seconds']:g} s of a 30 Hz pose stream sweeping +-8 mm with 0-3 mm indentation; "
-        "pipeline = the next pose's mechanics overlaps this pose's imaging."]
+        "pipeline = the next pose's mechanics overlaps this pose's imaging. The coarse mesh trades accuracy "
+        "for speed (section 'FEM mesh level' has its errors)."]
 
 
 def sweep(quick: bool):

@@ -87,7 +87,8 @@ def neo_hookean(points_m: np.ndarray, element_points: np.ndarray, point_dofs: np
     # The model numbers its elements patch by patch, in space order (`_in_space_order`).
     patch = _in_space_order(patch, points_m[element_points[:, :4]].mean(axis=1))
     in_order = np.argsort(patch, kind="stable")
-    element_points, young, poisson, patch = element_points[in_order], young[in_order], poisson[in_order], patch[in_order]
+    element_points, patch = element_points[in_order], patch[in_order]
+    young, poisson = young[in_order], poisson[in_order]
     grad_bary, volume = barycentric_gradients(points_m, element_points)
     if order == 1:
         gradients = grad_bary[:, None]
@@ -121,7 +122,7 @@ def _in_space_order(patch: np.ndarray, centroids_m: np.ndarray) -> np.ndarray:
     """The patches (M,) renumbered along a Morton curve through their centroids (each element's centroid
     (M x 3); a patch's, the mean of its elements'): the assembly adds each patch's block into the rows of
     its nodes, and the mesher's node numbers put one element's rows far apart (half the mesh, median), so
-    patches taken in space order find those rows still in cache (the tangent's assembly 2x faster on the
+    patches taken in space order find those rows still in cache (the tangent's assembly 1.3x faster on the
     default mesh); the model stores its elements in that order, so that their own arrays are read in turn."""
     n_patches = int(patch.max()) + 1
     centre = np.stack([np.bincount(patch, centroids_m[:, c], n_patches) for c in range(3)], axis=1)
