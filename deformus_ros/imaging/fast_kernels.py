@@ -83,6 +83,12 @@ FRESNEL_TABLE_STEP = 1.0 / 128
 _FRESNEL_NODES = np.arange(0.0, FRESNEL_TABLE_LIMIT + 2 * FRESNEL_TABLE_STEP, FRESNEL_TABLE_STEP)
 FRESNEL_TABLE = np.array([complex(c, s) for s, c in zip(*scipy.special.fresnel(_FRESNEL_NODES))])
 FRESNEL_SLOPE = np.exp(0.5j * np.pi * _FRESNEL_NODES ** 2)  # d/dx (C + i S), exact
+# exp(2 pi i p) on p = j / TURN_STEPS (cubic Hermite with its exact derivative, error < 4e-12): the
+# asymptotic branch's exp(i pi x^2 / 2) from the fractional part of x^2 / 4, instead of a sine and cosine
+# of an argument in the thousands
+TURN_STEPS = 1024
+TURN_TABLE = np.exp(2j * np.pi * np.arange(TURN_STEPS + 2) / TURN_STEPS)
+TURN_SLOPE = 2j * np.pi / TURN_STEPS * TURN_TABLE  # d/dj
 
 
 @numba.njit(cache=True, nogil=True)
@@ -95,7 +101,7 @@ def fresnel_integrals(x):
     f and g summed to where their terms fall below 1e-12: below |x| = 6 term by term until they stop
     falling, beyond as polynomials in 1 / (pi x^2)^2 of the degree that reaches it there (most points of a
     frame are many Fresnel zones from an aperture edge, and a loop with a test per term costs as much as
-    the trigonometry). Odd in x."""
+    the trigonometry), and sin and cos of pi x^2 / 2 from TURN_TABLE. Odd in x."""
     ax = abs(x)
     if ax < FRESNEL_TABLE_LIMIT:
         where = ax / FRESNEL_TABLE_STEP
@@ -130,8 +136,14 @@ def fresnel_integrals(x):
             f_term, g_term = f_next, g_next
     f = f_sum * ax * inv_w
     g = g_sum * ax * inv_w * inv_w
-    z = 0.5 * math.pi * ax * ax
-    sin_z, cos_z = math.sin(z), math.cos(z)
+    quarter = 0.25 * ax * ax
+    where = (quarter - math.floor(quarter)) * TURN_STEPS
+    node = int(where)
+    t = where - node
+    t2, t3 = t * t, t * t * t
+    turn = ((2 * t3 - 3 * t2 + 1) * TURN_TABLE[node] + (t3 - 2 * t2 + t) * TURN_SLOPE[node]
+            + (-2 * t3 + 3 * t2) * TURN_TABLE[node + 1] + (t3 - t2) * TURN_SLOPE[node + 1])
+    sin_z, cos_z = turn.imag, turn.real  # of z = pi x^2 / 2
     value = complex(0.5 + f * sin_z - g * cos_z, 0.5 - f * cos_z - g * sin_z)
     return value if x >= 0 else -value
 
