@@ -127,8 +127,8 @@ def coupling_weight(xd: Transducer, pos, angles, f_number: float, coupled) -> np
     which_lo, which_hi = which[:len(lo)], which[len(lo):]
     transmit = np.zeros(len(pos), complex)
     shares = np.empty(len(heard), complex)
-    transmit_shares(pos[heard, 0].copy(), depth, np.sin(angles), np.cos(angles), 2 * np.pi * xd.fc / xd.c, edges,
-                    which_lo[0], which_hi[0], which_lo[1:].copy(), which_hi[1:].copy(), shares)
+    transmit_shares(pos[heard, 0], depth, np.sin(angles), np.cos(angles), 2 * np.pi * xd.fc / xd.c, edges,
+                    which_lo[0], which_hi[0], which_lo[1:], which_hi[1:], shares)
     transmit[heard] = shares
     return transmit * receive
 
