@@ -45,8 +45,7 @@ class NeoHookean:
     weights_m3: np.ndarray  # (M, Q) reference volume each quadrature point stands for
     mu_pa: np.ndarray  # (M,)
     lambda_pa: np.ndarray  # (M,)
-    patch_first: np.ndarray  # (N + 1,) patch p holds elements patch_elements[patch_first[p]:patch_first[p + 1]]
-    patch_elements: np.ndarray  # (M,)
+    patch_first: np.ndarray  # (N + 1,) patch p holds elements patch_first[p] <= e < patch_first[p + 1]
     patch_dof_first: np.ndarray  # (N + 1,) patch p's DOFs are patch_dofs[patch_dof_first[p]:...[p + 1]]
     patch_dofs: np.ndarray
     local_dofs: np.ndarray  # (M, 3 n_local) each element DOF's position in its patch's DOFs
@@ -70,7 +69,7 @@ class NeoHookean:
     def kernel_arguments(self) -> tuple:
         """The arrays `_assemble_range` reads, in its order."""
         return (self.element_dofs, self.shape_gradients, self.weights_m3, self.mu_pa, self.lambda_pa,
-                self.patch_first, self.patch_elements, self.patch_dof_first, self.patch_dofs, self.local_dofs,
+                self.patch_first, self.patch_dof_first, self.patch_dofs, self.local_dofs,
                 self.patch_volume, self.scatter_first, self.scatter)
 
 
@@ -106,15 +105,14 @@ def neo_hookean(points_m: np.ndarray, element_points: np.ndarray, point_dofs: np
         weights = np.repeat(volume[:, None] / 4, 4, axis=1)
     element_dofs = point_dofs[element_points].reshape(len(element_points), -1).astype(np.int64)
     n_dofs = int(point_dofs.max()) + 1
-    patch_elements = np.arange(len(element_points))
-    patch_first = np.searchsorted(patch[patch_elements], np.arange(patch.max() + 2))
-    patch_dof_first, patch_dofs, local_dofs = _patch_dofs(element_dofs, patch_first, patch_elements)
+    patch_first = np.searchsorted(patch, np.arange(patch.max() + 2))
+    patch_dof_first, patch_dofs, local_dofs = _patch_dofs(element_dofs, patch_first)
     indptr, indices = _pattern_rows(patch_dof_first, patch_dofs, n_dofs)
     scatter_first, scatter = _pattern_scatter(patch_dof_first, patch_dofs, indptr, indices)
     mu = young / (2 * (1 + poisson))
     lam = young * poisson / ((1 + poisson) * (1 - 2 * poisson))
     return NeoHookean(n_dofs, element_dofs, np.ascontiguousarray(gradients), np.ascontiguousarray(weights),
-                      mu, lam, patch_first, patch_elements, patch_dof_first, patch_dofs, local_dofs,
+                      mu, lam, patch_first, patch_dof_first, patch_dofs, local_dofs,
                       order == 1, indptr, indices, scatter_first, scatter)
 
 
@@ -151,7 +149,7 @@ def model_for(mechanics, scene) -> NeoHookean:
 
 
 @numba.njit(cache=True)
-def _patch_dofs(element_dofs, patch_first, patch_elements):
+def _patch_dofs(element_dofs, patch_first):
     # Each patch's DOFs in order of first appearance, and where each element's DOFs sit among them.
     n_elements, n_local = element_dofs.shape
     n_patches = len(patch_first) - 1
@@ -160,8 +158,7 @@ def _patch_dofs(element_dofs, patch_first, patch_elements):
     local = np.empty((n_elements, n_local), dtype=np.int64)
     for p in range(n_patches):
         start, count = dof_first[p], 0
-        for slot in range(patch_first[p], patch_first[p + 1]):
-            e = patch_elements[slot]
+        for e in range(patch_first[p], patch_first[p + 1]):
             for a in range(n_local):
                 d = element_dofs[e, a]
                 position = -1
@@ -267,7 +264,7 @@ def _assemble_parts(u, bounds, force, data, tangent, arrays):
 
 @numba.njit(cache=True)
 def _assemble_range(first, last, u, force, data, tangent, arrays):
-    (element_dofs, gradients, weights, mu, lam, patch_first, patch_elements, patch_dof_first, patch_dofs,
+    (element_dofs, gradients, weights, mu, lam, patch_first, patch_dof_first, patch_dofs,
      local_dofs, patch_volume, scatter_first, scatter) = arrays
     n_quadrature, n_local = gradients.shape[1], gradients.shape[2]
     largest = 0
@@ -291,8 +288,7 @@ def _assemble_range(first, last, u, force, data, tangent, arrays):
         # A patch of one P1 element: its volume ratio is its det F, and the lambda term the point's own
         # (the same energy, force and tangent, without the patch's volume terms).
         on_volume = patch_volume and patch_first[p + 1] - patch_first[p] > 1
-        for slot in range(patch_first[p], patch_first[p + 1]):
-            e = patch_elements[slot]
+        for e in range(patch_first[p], patch_first[p + 1]):
             local = local_dofs[e]
             m_e, l_e = mu[e], lam[e]
             for q in range(n_quadrature):
@@ -365,7 +361,7 @@ def _assemble_range(first, last, u, force, data, tangent, arrays):
             continue
         if on_volume:
             # W = V lambda/2 (ln J_P)^2 with J_P = deformed / reference volume, d(deformed volume)/du = s.
-            l_p = lam[patch_elements[patch_first[p]]]
+            l_p = lam[patch_first[p]]
             ratio = deformed_volume / reference_volume
             log_ratio = np.log(ratio)
             energy += reference_volume * 0.5 * l_p * log_ratio * log_ratio
