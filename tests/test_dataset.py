@@ -119,6 +119,17 @@ def _fields(msg):
     return bytes(msg) if not isinstance(msg, (int, str, bool)) else msg
 
 
+def _first_difference(topic, stamp, msg, serial_msg) -> str:
+    """Where a worker's message differs from the serial one: for an image, how many pixels and by how much."""
+    if topic == "/us/bmode":
+        ours, theirs = (np.frombuffer(bytes(m.data), np.uint8).astype(int) for m in (msg, serial_msg))
+        if ours.shape == theirs.shape:
+            changed = np.flatnonzero(ours != theirs)
+            return (f"{topic} at {stamp} ns: {len(changed)} of {len(ours)} pixels differ, by up to "
+                    f"{np.abs(ours - theirs).max()} (first at byte {changed[:1].tolist()})")
+    return f"{topic} at {stamp} ns differs"
+
+
 PREPARATION_STAGES = {"fem_precompute", "contact_prepare"}  # build or load a cache entry
 
 
@@ -163,8 +174,8 @@ def test_each_mcap_is_what_a_serial_simulate_writes(built, name, tmp_path):
         assert (topic, stamp) == (serial_topic, serial_stamp)
         if topic == "/diagnostics":
             assert _without_run_dependent(msg) == _without_run_dependent(serial_msg)
-        else:
-            assert _fields(msg) == _fields(serial_msg)  # poses and images: every field, every pixel
+        else:  # poses and images: every field, every pixel
+            assert _fields(msg) == _fields(serial_msg), _first_difference(topic, stamp, msg, serial_msg)
     assert ours.metadata.keys() == theirs.metadata.keys()
     for record in ours.metadata:  # scene, software, ...: all alike but the wall-clock start of the recording
         assert ({k: v for k, v in ours.metadata[record].items() if k not in RUN_DEPENDENT_METADATA}
