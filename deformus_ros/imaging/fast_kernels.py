@@ -88,7 +88,18 @@ FRESNEL_SLOPE = np.exp(0.5j * np.pi * _FRESNEL_NODES ** 2)  # d/dx (C + i S), ex
 # of an argument in the thousands
 TURN_STEPS = 1024
 TURN_TABLE = np.exp(2j * np.pi * np.arange(TURN_STEPS + 2) / TURN_STEPS)
-TURN_SLOPE = 2j * np.pi / TURN_STEPS * TURN_TABLE  # d/dj
+TURN_SLOPE = 2j * np.pi / TURN_STEPS * TURN_TABLE  # d/dj: per table step
+
+
+@numba.njit(cache=True, nogil=True)
+def _hermite(values, slopes, where, step):
+    """Cubic Hermite interpolation of a table at fractional index `where` >= 0: values[j] and their
+    derivatives slopes[j] (per unit of the table's variable, `step` of it between nodes)."""
+    node = int(where)
+    t = where - node
+    t2, t3 = t * t, t * t * t
+    return ((2 * t3 - 3 * t2 + 1) * values[node] + (t3 - 2 * t2 + t) * step * slopes[node]
+            + (-2 * t3 + 3 * t2) * values[node + 1] + (t3 - t2) * step * slopes[node + 1])
 
 
 @numba.njit(cache=True, nogil=True)
@@ -104,13 +115,7 @@ def fresnel_integrals(x):
     the trigonometry), and sin and cos of pi x^2 / 2 from TURN_TABLE. Odd in x."""
     ax = abs(x)
     if ax < FRESNEL_TABLE_LIMIT:
-        where = ax / FRESNEL_TABLE_STEP
-        node = int(where)
-        t = where - node
-        h = FRESNEL_TABLE_STEP
-        t2, t3 = t * t, t * t * t
-        value = ((2 * t3 - 3 * t2 + 1) * FRESNEL_TABLE[node] + (t3 - 2 * t2 + t) * h * FRESNEL_SLOPE[node]
-                 + (-2 * t3 + 3 * t2) * FRESNEL_TABLE[node + 1] + (t3 - t2) * h * FRESNEL_SLOPE[node + 1])
+        value = _hermite(FRESNEL_TABLE, FRESNEL_SLOPE, ax / FRESNEL_TABLE_STEP, FRESNEL_TABLE_STEP)
         return value if x >= 0 else -value
     inv_w = 1.0 / (math.pi * ax * ax)  # the one division: 1 / (pi x) = x inv_w
     q = inv_w * inv_w
@@ -137,12 +142,7 @@ def fresnel_integrals(x):
     f = f_sum * ax * inv_w
     g = g_sum * ax * inv_w * inv_w
     quarter = 0.25 * ax * ax
-    where = (quarter - math.floor(quarter)) * TURN_STEPS
-    node = int(where)
-    t = where - node
-    t2, t3 = t * t, t * t * t
-    turn = ((2 * t3 - 3 * t2 + 1) * TURN_TABLE[node] + (t3 - 2 * t2 + t) * TURN_SLOPE[node]
-            + (-2 * t3 + 3 * t2) * TURN_TABLE[node + 1] + (t3 - t2) * TURN_SLOPE[node + 1])
+    turn = _hermite(TURN_TABLE, TURN_SLOPE, (quarter - math.floor(quarter)) * TURN_STEPS, 1.0)
     sin_z, cos_z = turn.imag, turn.real  # of z = pi x^2 / 2
     value = complex(0.5 + f * sin_z - g * cos_z, 0.5 - f * cos_z - g * sin_z)
     return value if x >= 0 else -value
