@@ -83,12 +83,12 @@ FRESNEL_TABLE_STEP = 1.0 / 128
 _FRESNEL_NODES = np.arange(0.0, FRESNEL_TABLE_LIMIT + 2 * FRESNEL_TABLE_STEP, FRESNEL_TABLE_STEP)
 FRESNEL_TABLE = np.array([complex(c, s) for s, c in zip(*scipy.special.fresnel(_FRESNEL_NODES))])
 FRESNEL_SLOPE = np.exp(0.5j * np.pi * _FRESNEL_NODES ** 2)  # d/dx (C + i S), exact
-# exp(2 pi i p) on p = j / TURN_STEPS (cubic Hermite with its exact derivative, error < 4e-12): the
-# asymptotic branch's exp(i pi x^2 / 2) from the fractional part of x^2 / 4, instead of a sine and cosine
-# of an argument in the thousands
+# exp(2 pi i p) at p = j / TURN_STEPS, times the rotation by the rest of p (a short series, error < 2e-15):
+# the asymptotic branch's exp(i pi x^2 / 2) from the fractional part of x^2 / 4, instead of a sine and
+# cosine of an argument in the thousands
 TURN_STEPS = 1024
-TURN_TABLE = np.exp(2j * np.pi * np.arange(TURN_STEPS + 2) / TURN_STEPS)
-TURN_SLOPE = 2j * np.pi / TURN_STEPS * TURN_TABLE  # d/dj: per table step
+TURN_COS = np.cos(2 * np.pi * np.arange(TURN_STEPS + 1) / TURN_STEPS)
+TURN_SIN = np.sin(2 * np.pi * np.arange(TURN_STEPS + 1) / TURN_STEPS)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -103,20 +103,33 @@ def _hermite(values, slopes, where, step):
 
 
 @numba.njit(cache=True, nogil=True)
+def _turn(p):
+    """cos and sin of 2 pi p, 0 <= p < 1: the table's node below, rotated by the rest (at most 2 pi /
+    TURN_STEPS, so that four terms of the series are exact to rounding)."""
+    where = p * TURN_STEPS
+    node = int(where)
+    angle = (where - node) * (2.0 * math.pi / TURN_STEPS)
+    angle2 = angle * angle
+    cos_rest = 1.0 - angle2 * (0.5 - angle2 * (1.0 / 24.0))
+    sin_rest = angle * (1.0 - angle2 * (1.0 / 6.0 - angle2 * (1.0 / 120.0)))
+    return (TURN_COS[node] * cos_rest - TURN_SIN[node] * sin_rest,
+            TURN_COS[node] * sin_rest + TURN_SIN[node] * cos_rest)
+
+
+@numba.njit(cache=True, nogil=True)
 def fresnel_integrals(x):
     """C(x) + i S(x), the Fresnel integrals int_0^x exp(i pi t^2 / 2) dt, to about 1e-7 absolute.
 
     |x| < 3: cubic Hermite interpolation of scipy's values on a 1/128 grid, with the exact derivative
     (error < 4e-9); beyond: the asymptotic expansion C = 1/2 + f sin(pi x^2 / 2) - g cos(pi x^2 / 2),
     S = 1/2 - f cos(pi x^2 / 2) - g sin(pi x^2 / 2) (Abramowitz & Stegun 7.3.9, 7.3.10, 7.3.27, 7.3.28),
-    f and g summed to where their terms fall below 1e-12: below |x| = 6 term by term until they stop
-    falling, beyond as polynomials in 1 / (pi x^2)^2 of the degree that reaches it there (most points of a
-    frame are many Fresnel zones from an aperture edge, and a loop with a test per term costs as much as
-    the trigonometry), and sin and cos of pi x^2 / 2 from TURN_TABLE. Odd in x."""
+    f and g as polynomials in 1 / (pi x^2)^2 of a fixed degree per range of |x| (a loop with a test per
+    term costs as much as the rest), and sin and cos of pi x^2 / 2 from `_turn`. Odd in x."""
     ax = abs(x)
+    sign = math.copysign(1.0, x)  # a multiply, not a branch: the sign of x is random from call to call
     if ax < FRESNEL_TABLE_LIMIT:
         value = _hermite(FRESNEL_TABLE, FRESNEL_SLOPE, ax / FRESNEL_TABLE_STEP, FRESNEL_TABLE_STEP)
-        return value if x >= 0 else -value
+        return complex(sign * value.real, sign * value.imag)
     inv_w = 1.0 / (math.pi * ax * ax)  # the one division: 1 / (pi x) = x inv_w
     q = inv_w * inv_w
     # the terms' coefficients are (4n - 1)!! for f and (4n + 1)!! for g, alternating in sign
@@ -126,26 +139,17 @@ def fresnel_integrals(x):
     elif ax >= 6.0:  # the seventh terms are below 2e-12 here
         f_sum = 1.0 + q * (-3.0 + q * (105.0 + q * (-10395.0 + q * (2027025.0 + q * -654729075.0))))
         g_sum = 1.0 + q * (-15.0 + q * (945.0 + q * (-135135.0 + q * (34459425.0 + q * -13749310575.0))))
-    else:
-        f_sum, g_sum = 0.0, 0.0
-        f_term, g_term = 1.0, 1.0
-        n = 0
-        while True:
-            f_sum += f_term
-            g_sum += g_term
-            n += 1
-            f_next = -f_term * (4 * n - 3) * (4 * n - 1) * q
-            g_next = -g_term * (4 * n - 1) * (4 * n + 1) * q
-            if abs(f_next) >= abs(f_term) or abs(f_next) < 1e-12:
-                break
-            f_term, g_term = f_next, g_next
+    else:  # eight terms: at |x| = 3 they stop falling after the eighth (the expansion's own error there,
+        # 8e-8); from |x| = 3.2 the ninth is below 2e-8, and the later ones smaller still
+        f_sum = 1.0 + q * (-3.0 + q * (105.0 + q * (-10395.0 + q * (2027025.0 + q * (
+            -654729075.0 + q * (316234143225.0 + q * -213458046676875.0))))))
+        g_sum = 1.0 + q * (-15.0 + q * (945.0 + q * (-135135.0 + q * (34459425.0 + q * (
+            -13749310575.0 + q * (7905853580625.0 + q * -6190283353629375.0))))))
     f = f_sum * ax * inv_w
     g = g_sum * ax * inv_w * inv_w
     quarter = 0.25 * ax * ax
-    turn = _hermite(TURN_TABLE, TURN_SLOPE, (quarter - math.floor(quarter)) * TURN_STEPS, 1.0)
-    sin_z, cos_z = turn.imag, turn.real  # of z = pi x^2 / 2
-    value = complex(0.5 + f * sin_z - g * cos_z, 0.5 - f * cos_z - g * sin_z)
-    return value if x >= 0 else -value
+    cos_z, sin_z = _turn(quarter - math.floor(quarter))  # of z = pi x^2 / 2
+    return complex(sign * (0.5 + f * sin_z - g * cos_z), sign * (0.5 - f * cos_z - g * sin_z))
 
 
 @numba.njit(cache=True, nogil=True)

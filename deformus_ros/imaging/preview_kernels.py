@@ -58,14 +58,15 @@ def transmit_shares(x, depth, sines, cosines, k, edges, whole_lo, whole_hi, run_
     A point whose whole-array factor sums to 0 gets 0."""
     n_edges = edges.shape[0]
     tangents = sines / cosines
-    curvatures = k / math.pi * cosines ** 3
+    # the Fresnel scale sqrt(k cos^3 / (pi depth)) as a wave's factor times a point's: no root per pair
+    root_curvatures = np.sqrt(k / math.pi * cosines ** 3)
     for i in numba.prange(x.shape[0]):
         fresnel = np.empty(n_edges, np.complex128)
         whole, part = 0j, 0j
-        inv_depth = 1.0 / depth[i]
+        root_inv_depth = 1.0 / math.sqrt(depth[i])
         for a in range(sines.shape[0]):
             foot = x[i] - depth[i] * tangents[a]
-            scale = math.sqrt(curvatures[a] * inv_depth)
+            scale = root_curvatures[a] * root_inv_depth
             for e in range(n_edges):
                 fresnel[e] = fresnel_integrals((edges[e] - foot) * scale)
             whole += fresnel[whole_hi] - fresnel[whole_lo]
