@@ -356,22 +356,19 @@ def test_display_options_from_the_scene(scene_path):
 
 
 def test_fresnel_integrals_match_scipy():
-    """The fast preset's own Fresnel integrals (table below |x| = 3, asymptotic beyond) against scipy's."""
-    import numba
+    """The fast and preview presets' own Fresnel integrals (table below |x| = 3, asymptotic beyond) against
+    scipy's, at both sides of the switch too."""
     import scipy.special
 
     from deformus_ros.imaging.fast_kernels import fresnel_integrals
 
-    @numba.njit
-    def evaluate(x, out):
-        for i in range(x.shape[0]):
-            out[i] = fresnel_integrals(x[i])
-
-    x = np.concatenate([np.linspace(-40, 40, 80001), np.linspace(2.99, 3.01, 2001), [0.0, 1e-9, -1e-9]])
-    ours = np.empty(len(x), complex)
-    evaluate(x, ours)
+    x = np.concatenate([np.linspace(-40, 40, 80001), np.linspace(2.99, 3.01, 2001), np.linspace(-6.1, -5.9, 2001),
+                        [0.0, 1e-9, -1e-9]])
+    ours_c, ours_s = np.empty(len(x)), np.empty(len(x))
+    fresnel_integrals(x, ours_c, ours_s)
     s, c = scipy.special.fresnel(x)
-    assert np.max(np.abs(ours - (c + 1j * s))) < 1e-7
+    assert np.max(np.abs(ours_c - c)) < 1e-7
+    assert np.max(np.abs(ours_s - s)) < 1e-7
 
 
 def test_preview_transmit_share_matches_scipys_fresnel_integrals(probe, scene):

@@ -81,8 +81,11 @@ def receive_and_deposit(buf, tx_samples, tx_weight, samples_per_m, pos, e_lo, e_
 FRESNEL_TABLE_LIMIT = 3.0  # |x| below it: the table; above it: the asymptotic expansion (error < 1e-7)
 FRESNEL_TABLE_STEP = 1.0 / 128
 _FRESNEL_NODES = np.arange(0.0, FRESNEL_TABLE_LIMIT + 2 * FRESNEL_TABLE_STEP, FRESNEL_TABLE_STEP)
-FRESNEL_TABLE = np.array([complex(c, s) for s, c in zip(*scipy.special.fresnel(_FRESNEL_NODES))])
-FRESNEL_SLOPE = np.exp(0.5j * np.pi * _FRESNEL_NODES ** 2)  # d/dx (C + i S), exact
+_FRESNEL_SIN, _FRESNEL_COS = scipy.special.fresnel(_FRESNEL_NODES)
+FRESNEL_C, FRESNEL_S = _FRESNEL_COS.copy(), _FRESNEL_SIN.copy()
+# d/dx (C + i S) = exp(i pi x^2 / 2), exact
+FRESNEL_C_SLOPE, FRESNEL_S_SLOPE = np.cos(0.5 * np.pi * _FRESNEL_NODES ** 2), np.sin(0.5 * np.pi * _FRESNEL_NODES ** 2)
+_FRESNEL_LAST_NODE = len(_FRESNEL_NODES) - 2
 # exp(2 pi i p) at p = j / TURN_STEPS, times the rotation by the rest of p (a short series, error < 2e-15):
 # the asymptotic branch's exp(i pi x^2 / 2) from the fractional part of x^2 / 4, instead of a sine and
 # cosine of an argument in the thousands
@@ -91,78 +94,59 @@ TURN_COS = np.cos(2 * np.pi * np.arange(TURN_STEPS + 1) / TURN_STEPS)
 TURN_SIN = np.sin(2 * np.pi * np.arange(TURN_STEPS + 1) / TURN_STEPS)
 
 
-@numba.njit(cache=True, nogil=True)
-def _hermite(values, slopes, where, step):
-    """Cubic Hermite interpolation of a table at fractional index `where` >= 0: values[j] and their
-    derivatives slopes[j] (per unit of the table's variable, `step` of it between nodes)."""
-    node = int(where)
-    t = where - node
-    t2, t3 = t * t, t * t * t
-    return ((2 * t3 - 3 * t2 + 1) * values[node] + (t3 - 2 * t2 + t) * step * slopes[node]
-            + (-2 * t3 + 3 * t2) * values[node + 1] + (t3 - t2) * step * slopes[node + 1])
-
-
-@numba.njit(cache=True, nogil=True)
-def _turn(p):
-    """cos and sin of 2 pi p, 0 <= p < 1: the table's node below, rotated by the rest (at most 2 pi /
-    TURN_STEPS, so that four terms of the series are exact to rounding)."""
-    where = p * TURN_STEPS
-    node = int(where)
-    angle = (where - node) * (2.0 * math.pi / TURN_STEPS)
-    angle2 = angle * angle
-    cos_rest = 1.0 - angle2 * (0.5 - angle2 * (1.0 / 24.0))
-    sin_rest = angle * (1.0 - angle2 * (1.0 / 6.0 - angle2 * (1.0 / 120.0)))
-    return (TURN_COS[node] * cos_rest - TURN_SIN[node] * sin_rest,
-            TURN_COS[node] * sin_rest + TURN_SIN[node] * cos_rest)
-
-
-@numba.njit(cache=True, nogil=True)
-def fresnel_integrals(x):
-    """C(x) + i S(x), the Fresnel integrals int_0^x exp(i pi t^2 / 2) dt, to about 1e-7 absolute.
+# error_model="numpy": without Python's zero-division checks (there is no division by zero here: |x| >= 3
+# where it divides) the loop compiles to SIMD instructions, 1.7x faster on the preview's transmit shares
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def fresnel_integrals(x, out_c, out_s):
+    """C(x) + i S(x), the Fresnel integrals int_0^x exp(i pi t^2 / 2) dt, of each x -> out_c, out_s; to
+    about 1e-7 absolute.
 
     |x| < 3: cubic Hermite interpolation of scipy's values on a 1/128 grid, with the exact derivative
     (error < 4e-9); beyond: the asymptotic expansion C = 1/2 + f sin(pi x^2 / 2) - g cos(pi x^2 / 2),
     S = 1/2 - f cos(pi x^2 / 2) - g sin(pi x^2 / 2) (Abramowitz & Stegun 7.3.9, 7.3.10, 7.3.27, 7.3.28),
-    f and g as polynomials in 1 / (pi x^2)^2 of a fixed degree per range of |x| (a loop with a test per
-    term costs as much as the rest), and sin and cos of pi x^2 / 2 from `_turn`. Odd in x."""
-    ax = abs(x)
-    sign = math.copysign(1.0, x)  # a multiply, not a branch: the sign of x is random from call to call
-    if ax < FRESNEL_TABLE_LIMIT:
-        value = _hermite(FRESNEL_TABLE, FRESNEL_SLOPE, ax / FRESNEL_TABLE_STEP, FRESNEL_TABLE_STEP)
-        return complex(sign * value.real, sign * value.imag)
-    inv_w = 1.0 / (math.pi * ax * ax)  # the one division: 1 / (pi x) = x inv_w
-    q = inv_w * inv_w
-    # the terms' coefficients are (4n - 1)!! for f and (4n + 1)!! for g, alternating in sign
-    if ax >= 12.0:  # the third terms are below 1.3e-12 here
-        f_sum = 1.0 + q * (-3.0 + q * 105.0)
-        g_sum = 1.0 + q * (-15.0 + q * 945.0)
-    elif ax >= 6.0:  # the seventh terms are below 2e-12 here
-        f_sum = 1.0 + q * (-3.0 + q * (105.0 + q * (-10395.0 + q * (2027025.0 + q * -654729075.0))))
-        g_sum = 1.0 + q * (-15.0 + q * (945.0 + q * (-135135.0 + q * (34459425.0 + q * -13749310575.0))))
-    else:  # eight terms: at |x| = 3 they stop falling after the eighth (the expansion's own error there,
-        # 8e-8); from |x| = 3.2 the ninth is below 2e-8, and the later ones smaller still
+    f and g to eight terms, where they stop falling at |x| = 3 (the expansion's own error there, 8e-8;
+    from |x| = 3.2 the ninth is below 2e-8). Odd in x. Both are evaluated for every x and one is kept:
+    without branches the loop runs on vector instructions. Callers batch their arguments for it."""
+    for j in range(x.shape[0]):
+        ax = abs(x[j])
+        sign = math.copysign(1.0, x[j])
+        # the table, its argument clamped so that an x beyond it reads inside it too
+        where = min(ax, FRESNEL_TABLE_LIMIT) / FRESNEL_TABLE_STEP
+        node = min(int(where), _FRESNEL_LAST_NODE)
+        t = where - node
+        t2 = t * t
+        t3 = t2 * t
+        h_value0, h_value1 = 2 * t3 - 3 * t2 + 1, -2 * t3 + 3 * t2
+        h_slope0, h_slope1 = (t3 - 2 * t2 + t) * FRESNEL_TABLE_STEP, (t3 - t2) * FRESNEL_TABLE_STEP
+        table_c = (h_value0 * FRESNEL_C[node] + h_slope0 * FRESNEL_C_SLOPE[node]
+                   + h_value1 * FRESNEL_C[node + 1] + h_slope1 * FRESNEL_C_SLOPE[node + 1])
+        table_s = (h_value0 * FRESNEL_S[node] + h_slope0 * FRESNEL_S_SLOPE[node]
+                   + h_value1 * FRESNEL_S[node + 1] + h_slope1 * FRESNEL_S_SLOPE[node + 1])
+        # the expansion, its argument clamped to where it holds
+        bx = max(ax, FRESNEL_TABLE_LIMIT)
+        inv_w = 1.0 / (math.pi * bx * bx)  # the one division: 1 / (pi x) = x inv_w
+        q = inv_w * inv_w
+        # the terms' coefficients are (4n - 1)!! for f and (4n + 1)!! for g, alternating in sign
         f_sum = 1.0 + q * (-3.0 + q * (105.0 + q * (-10395.0 + q * (2027025.0 + q * (
             -654729075.0 + q * (316234143225.0 + q * -213458046676875.0))))))
         g_sum = 1.0 + q * (-15.0 + q * (945.0 + q * (-135135.0 + q * (34459425.0 + q * (
             -13749310575.0 + q * (7905853580625.0 + q * -6190283353629375.0))))))
-    f = f_sum * ax * inv_w
-    g = g_sum * ax * inv_w * inv_w
-    quarter = 0.25 * ax * ax
-    cos_z, sin_z = _turn(quarter - math.floor(quarter))  # of z = pi x^2 / 2
-    return complex(sign * (0.5 + f * sin_z - g * cos_z), sign * (0.5 - f * cos_z - g * sin_z))
-
-
-@numba.njit(cache=True, nogil=True)
-def aperture_factor(x, depth, sine, cosine, k, run_lo, run_hi):
-    """The stationary-phase aperture factor of a plane wave steered to (sine, cosine) at lateral x and path
-    depth: the Fresnel integrals across the edges run_lo[r], run_hi[r] of each coupled run, summed; 1 + i
-    well inside the insonified zone."""
-    foot = x - depth * sine / cosine
-    scale = math.sqrt(k * cosine ** 3 / depth / math.pi)
-    total = 0j
-    for r in range(run_lo.shape[0]):
-        total += fresnel_integrals((run_hi[r] - foot) * scale) - fresnel_integrals((run_lo[r] - foot) * scale)
-    return total
+        f = f_sum * bx * inv_w
+        g = g_sum * bx * inv_w * inv_w
+        # cos and sin of z = pi x^2 / 2 = 2 pi x^2 / 4: the table node below the fractional part of x^2 / 4,
+        # rotated by the rest (at most 2 pi / TURN_STEPS, where four terms of the series are exact)
+        quarter = 0.25 * bx * bx
+        turn = (quarter - math.floor(quarter)) * TURN_STEPS
+        turn_node = int(turn)
+        angle = (turn - turn_node) * (2.0 * math.pi / TURN_STEPS)
+        angle2 = angle * angle
+        cos_rest = 1.0 - angle2 * (0.5 - angle2 * (1.0 / 24.0))
+        sin_rest = angle * (1.0 - angle2 * (1.0 / 6.0 - angle2 * (1.0 / 120.0)))
+        cos_z = TURN_COS[turn_node] * cos_rest - TURN_SIN[turn_node] * sin_rest
+        sin_z = TURN_COS[turn_node] * sin_rest + TURN_SIN[turn_node] * cos_rest
+        tabled = ax < FRESNEL_TABLE_LIMIT
+        out_c[j] = sign * (table_c if tabled else 0.5 + f * sin_z - g * cos_z)
+        out_s[j] = sign * (table_s if tabled else 0.5 - f * cos_z - g * sin_z)
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
@@ -173,9 +157,21 @@ def plane_wave_fields(x, depth, sines, cosines, offsets, sub_arrays, k, pitch, s
     the wavelets of each coupled run arrival_lo[r]..arrival_hi[r] (element centres; the plane front inside
     the insonified zone, the edge's circular wave outside), the earliest over the runs. offsets (A,): the
     steering delay's origin times c; sub_arrays (A,): the sub-element factor of each transmit."""
+    n_angles, n_runs = sines.shape[0], run_lo.shape[0]
     for i in numba.prange(x.shape[0]):
         d = depth[i]
-        for a in range(sines.shape[0]):
+        # the stationary-phase aperture factor of each wave: the Fresnel integrals across the edges of each
+        # coupled run (1 + i well inside the insonified zone), its arguments batched per point
+        edge_args = np.empty(2 * n_runs * n_angles)
+        fresnel_c, fresnel_s = np.empty(edge_args.shape[0]), np.empty(edge_args.shape[0])
+        for a in range(n_angles):
+            foot = x[i] - d * sines[a] / cosines[a]
+            scale = math.sqrt(k * cosines[a] ** 3 / d / math.pi)
+            for r in range(n_runs):
+                edge_args[2 * (a * n_runs + r)] = (run_lo[r] - foot) * scale
+                edge_args[2 * (a * n_runs + r) + 1] = (run_hi[r] - foot) * scale
+        fresnel_integrals(edge_args, fresnel_c, fresnel_s)
+        for a in range(n_angles):
             s, co = sines[a], cosines[a]
             path = d / co
             curvature = k * co ** 3 / d  # phi'' of the phase along the aperture at the foot
@@ -183,8 +179,13 @@ def plane_wave_fields(x, depth, sines, cosines, offsets, sub_arrays, k, pitch, s
             spreading = path if spreading_power == 1.0 else math.sqrt(path)
             element = co * math.sin(u) / u / spreading  # obliquity x directivity / spreading
             phase = k * (x[i] * s + d * co - offsets[a])
+            aperture_c, aperture_s = 0.0, 0.0
+            for r in range(n_runs):
+                lo, hi = 2 * (a * n_runs + r), 2 * (a * n_runs + r) + 1
+                aperture_c += fresnel_c[hi] - fresnel_c[lo]
+                aperture_s += fresnel_s[hi] - fresnel_s[lo]
             field[i, a] = (element * sub_arrays[a] / pitch * math.sqrt(math.pi / curvature)
-                           * aperture_factor(x[i], d, s, co, k, run_lo, run_hi)
+                           * complex(aperture_c, aperture_s)
                            * cmath.exp(complex(-atten_np_m * path, phase)))
             first = math.inf
             for r in range(arrival_lo.shape[0]):

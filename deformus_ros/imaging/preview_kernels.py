@@ -56,20 +56,25 @@ def transmit_shares(x, depth, sines, cosines, k, edges, whole_lo, whole_hi, run_
     run r's edges[run_lo[r]], edges[run_hi[r]]. A run that ends where the array does shares that edge's
     Fresnel integral with the whole array's, so each distinct edge is evaluated once per point and wave.
     A point whose whole-array factor sums to 0 gets 0."""
-    n_edges = edges.shape[0]
+    n_edges, n_angles = edges.shape[0], sines.shape[0]
     tangents = sines / cosines
     # the Fresnel scale sqrt(k cos^3 / (pi depth)) as a wave's factor times a point's: no root per pair
     root_curvatures = np.sqrt(k / math.pi * cosines ** 3)
     for i in numba.prange(x.shape[0]):
-        fresnel = np.empty(n_edges, np.complex128)
-        whole, part = 0j, 0j
+        edge_args = np.empty(n_edges * n_angles)  # edge e, wave a at e * n_angles + a
+        fresnel_c, fresnel_s = np.empty(edge_args.shape[0]), np.empty(edge_args.shape[0])
         root_inv_depth = 1.0 / math.sqrt(depth[i])
-        for a in range(sines.shape[0]):
-            foot = x[i] - depth[i] * tangents[a]
-            scale = root_curvatures[a] * root_inv_depth
-            for e in range(n_edges):
-                fresnel[e] = fresnel_integrals((edges[e] - foot) * scale)
-            whole += fresnel[whole_hi] - fresnel[whole_lo]
+        for e in range(n_edges):
+            for a in range(n_angles):
+                foot = x[i] - depth[i] * tangents[a]
+                edge_args[e * n_angles + a] = (edges[e] - foot) * root_curvatures[a] * root_inv_depth
+        fresnel_integrals(edge_args, fresnel_c, fresnel_s)
+        whole_c = whole_s = part_c = part_s = 0.0
+        for a in range(n_angles):
+            whole_c += fresnel_c[whole_hi * n_angles + a] - fresnel_c[whole_lo * n_angles + a]
+            whole_s += fresnel_s[whole_hi * n_angles + a] - fresnel_s[whole_lo * n_angles + a]
             for r in range(run_lo.shape[0]):
-                part += fresnel[run_hi[r]] - fresnel[run_lo[r]]
-        out[i] = part / whole if abs(whole) > 0 else 0j
+                part_c += fresnel_c[run_hi[r] * n_angles + a] - fresnel_c[run_lo[r] * n_angles + a]
+                part_s += fresnel_s[run_hi[r] * n_angles + a] - fresnel_s[run_lo[r] * n_angles + a]
+        whole = complex(whole_c, whole_s)
+        out[i] = complex(part_c, part_s) / whole if abs(whole) > 0 else 0j
