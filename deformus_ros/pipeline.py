@@ -114,6 +114,9 @@ class Deformation:
     displacement_at: Callable[..., np.ndarray] | None
     max_displacement_m: float  # largest |u| near the view
     inflow_m: np.ndarray  # (2, 3) how far tissue moves into the view through each face (lower, upper ends)
+    coupled: np.ndarray  # (n_elements,) bool: the elements that send and receive through tissue
+    scatterers_probe_m: np.ndarray  # (N, 3) the echoing scatterers in view, moved, probe frame
+    amplitudes: np.ndarray  # (N,)
     stage_seconds: dict[str, float] = field(default_factory=dict)
     # A linear solution strained beyond the scene's mechanics.linear_strain_limit: flagged, not hidden
     beyond_linear_limit: bool = False
@@ -202,8 +205,9 @@ class Simulator:
         return self.render(self.deform(pose))
 
     def deform(self, pose: Pose) -> "Deformation":
-        """Stages B and C's mechanics for one pose: back-projection, and the contact solve if it touches.
-        `render` does the rest; a caller may run the two in separate threads (a pipeline of frames)."""
+        """Stages B and C for one pose: back-projection, the contact solve if it touches, and the scatterers
+        in view moved by it. `render` images them; a caller may run the two in separate threads (a pipeline
+        of frames, its two halves of similar cost)."""
         from .backprojection import back_project
         check_pose_near_phantom(self.scene, pose)
         check_beam_into_tissue(pose)
@@ -213,7 +217,7 @@ class Simulator:
         effects = resolve_effects(self.scene, projection.in_contact)
         if not effects.deformation:
             self._contact_history = None  # contact lost: the skin no longer sticks anywhere
-            return Deformation(pose, projection, effects, None, None, 0.0, np.zeros((2, 3)), timer.seconds)
+            return self._with_scatterers(pose, projection, effects, None, None, 0.0, np.zeros((2, 3)), timer)
         if self._mechanics is None:
             with timer("fem_precompute"):
                 self.mechanics()
@@ -234,39 +238,49 @@ class Simulator:
         def displacement(points_m, location=None):
             return displacement_at(mechanics, field, points_m, location)
 
-        friction_incomplete = contact.frictionless_nodes > MAX_FRICTIONLESS_SHARE * int(contact.active.sum())
-        return Deformation(pose, projection, effects, contact, displacement, max_displacement, inflow,
-                           timer.seconds,
-                           not contact.large_strain and contact.strain > self.scene.mechanics.linear_strain_limit,
-                           friction_incomplete)
+        return self._with_scatterers(pose, projection, effects, contact, displacement, max_displacement, inflow,
+                                     timer)
 
-    def render(self, deformation: "Deformation") -> Frame:
-        """The scatterers in view, moved by the deformation, imaged: the frame of `deformation.pose`."""
-        timer = _StageTimer()
-        timer.seconds.update(deformation.stage_seconds)
-        scene, probe, pose = self.scene, self.scene.probe, deformation.pose
-        effects, contact = deformation.effects, deformation.contact
+    def _with_scatterers(self, pose, projection, effects, contact, displacement, max_displacement, inflow,
+                         timer) -> "Deformation":
+        """The deformation, with the elements it couples and the scatterers in view it moves."""
+        scene = self.scene
         with timer("coupling"):
-            coupled = coupled_elements(scene, pose, deformation.displacement_at)
+            coupled = coupled_elements(scene, pose, displacement)
         if not coupled.any():  # a probe in the air: no element sends sound into tissue, nothing echoes
             positions_probe, amplitudes = np.zeros((0, 3)), np.zeros(0)
         else:
             if effects.deformation:
                 with timer("scatterers_deformed"):
-                    scatterers = deformed_field_of_view(
-                        scene, pose, deformation.displacement_at, deformation.inflow_m,
-                        expand=effects.fov_expansion, cache=self._scatterers_located()).scatterers
+                    scatterers = deformed_field_of_view(scene, pose, displacement, inflow,
+                                                        expand=effects.fov_expansion,
+                                                        cache=self._scatterers_located()).scatterers
             else:
                 with timer("scatterers"):
                     scatterers = fetch_field_of_view(scene, pose)
             echoing = scatterers.amplitudes != 0  # anechoic scatterers cost imaging time and add nothing
             positions_probe = pose.to_probe(scatterers.positions_m[echoing])
             amplitudes = scatterers.amplitudes[echoing]
+        friction_incomplete = (contact is not None and
+                               contact.frictionless_nodes > MAX_FRICTIONLESS_SHARE * int(contact.active.sum()))
+        beyond_linear_limit = (contact is not None and not contact.large_strain
+                               and contact.strain > scene.mechanics.linear_strain_limit)
+        return Deformation(pose, projection, effects, contact, displacement, max_displacement, inflow, coupled,
+                           positions_probe, amplitudes, timer.seconds, beyond_linear_limit, friction_incomplete)
+
+    def render(self, deformation: "Deformation") -> Frame:
+        """Stage D: the deformation's scatterers imaged: the frame of `deformation.pose`."""
+        timer = _StageTimer()
+        timer.seconds.update(deformation.stage_seconds)
+        scene, probe, pose = self.scene, self.scene.probe, deformation.pose
+        effects, contact = deformation.effects, deformation.contact
+        positions_probe, amplitudes = deformation.scatterers_probe_m, deformation.amplitudes
         try:
             with timer("imaging"):
                 image = imaging.simulate_image(positions_probe, amplitudes, probe, scene.acquisition, self.preset,
                                                elevation=effects.elevation, attenuation=effects.attenuation,
-                                               compounding=effects.compounding, coupled_elements=coupled)
+                                               compounding=effects.compounding,
+                                               coupled_elements=deformation.coupled)
         except imaging.ImagingError as e:  # a non-finite image is refused, never shown black
             raise PoseError(f"imaging: {e}") from e
         stage_seconds = dict(timer.seconds)

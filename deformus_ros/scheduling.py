@@ -1,8 +1,9 @@
 """Frame scheduling, without ROS: which accepted pose is simulated when, on which thread, and what is counted.
 
-A simulator is any object with `deform(pose) -> deformation` (mechanics) and `render(deformation) -> frame`
-(imaging), and optionally `prepare()` (JIT and FEM precompute up front). The scheduler builds it on its own
-thread, so a slow precompute never blocks the caller, and runs frames on worker threads:
+A simulator is any object with `deform(pose) -> deformation` (mechanics, and the scatterers it moves) and
+`render(deformation) -> frame` (imaging), and optionally `prepare()` (JIT and FEM precompute up front). The
+scheduler builds it on its own thread, so a slow precompute never blocks the caller, and runs frames on
+worker threads:
 
 * `realtime`: a slot holds only the newest pose; a pose replaced before it was taken is counted as dropped.
 * `replay`: an unbounded FIFO; every pose is simulated, in order.
