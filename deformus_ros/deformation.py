@@ -24,7 +24,7 @@ import numpy as np
 from .mechanics.fields import PointLocation
 from .pose import Pose
 from .scatterers import (ScattererSet, box_corners_phantom, fetch_blocks, fetch_box, field_of_view_box,
-                         inside_oriented_box, select_in_box, shadowed)
+                         inside_oriented_box, shadowed)
 from .scene import Scene
 
 EXPANSION_MARGIN_M = 0.5e-3
@@ -57,7 +57,12 @@ class ScattererCache:
                  max_blocks: int = MAX_CACHED_BLOCKS):
         self.scene, self.locate, self.max_blocks = scene, locate, max_blocks
         self.blocks_drawn = 0
-        self._blocks: OrderedDict[tuple, tuple] = OrderedDict()
+        # Each block's points lie in one run of rows of the `_store` arrays (positions, amplitudes, labels,
+        # element, shape values): a frame selects its points from the runs of its blocks in place, where
+        # joining its blocks (hundreds, two to three times its points) first cost more than the selection.
+        self._runs: OrderedDict[tuple, tuple[int, int]] = OrderedDict()  # block key -> (first row, rows)
+        self._store: tuple[np.ndarray, ...] | None = None
+        self._rows_used = 0
         self._lock = threading.Lock()  # a simulator's frames may be rendered from more than one thread
 
     def fetch(self, pose: Pose, lower_probe_m, upper_probe_m, seed: int | None = None):
@@ -69,21 +74,21 @@ class ScattererCache:
             return empty, self.locate(empty.positions_m)
         keys = [(seed, *block) for block in blocks.tolist()]
         with self._lock:
-            missing = [n for n, key in enumerate(keys) if key not in self._blocks]
+            missing = [n for n, key in enumerate(keys) if key not in self._runs]
             if missing:
                 self._draw(blocks[missing], [keys[n] for n in missing], seed)
-            parts = []
             for key in keys:
-                self._blocks.move_to_end(key)
-                parts.append(self._blocks[key])
-            while len(self._blocks) > max(self.max_blocks, len(keys)):
-                self._blocks.popitem(last=False)
-        positions, amplitudes, labels, element, shape_values = (np.concatenate([part[f] for part in parts])
-                                                                 for f in range(5))
-        index = select_in_box(positions, pose, lower_probe_m, upper_probe_m)
-        location = PointLocation(element[index], shape_values[index])
-        chosen = ScattererSet(positions[index], amplitudes[index], labels[index])
-        return shadowed(self.scene, chosen, pose), location
+                self._runs.move_to_end(key)
+            runs = np.array([self._runs[key] for key in keys], np.int64)
+            while len(self._runs) > max(self.max_blocks, len(keys)):
+                self._runs.popitem(last=False)
+            # Rows are only ever appended, or copied to new arrays: what a frame reads stays as it is.
+            store = self._store
+        positions, amplitudes, labels, element, shape_values = _rows_in_box(
+            runs[:, 0], runs[:, 1], *store, pose.position_m, np.ascontiguousarray(pose.rotation),
+            np.asarray(lower_probe_m, float), np.asarray(upper_probe_m, float))
+        return shadowed(self.scene, ScattererSet(positions, amplitudes, labels), pose), PointLocation(element,
+                                                                                                     shape_values)
 
     def _blocks_meeting(self, pose: Pose, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
         """Lowest cells (K x 3) of the blocks, within the phantom, that the oriented box meets, in x, y, z order."""
@@ -104,11 +109,82 @@ class ScattererCache:
     def _draw(self, blocks: np.ndarray, keys: list, seed: int | None) -> None:
         drawn, counts = fetch_blocks(self.scene, blocks, BLOCK_CELLS, seed)
         location = self.locate(drawn.positions_m)
+        fields = (drawn.positions_m, drawn.amplitudes, drawn.labels, location.element, location.shape_values)
+        self._make_room(fields)
+        first = self._rows_used
+        for target, field in zip(self._store, fields):
+            target[first:first + len(drawn)] = field
+        self._rows_used += len(drawn)
         ends = np.cumsum(counts)
         for key, start, end in zip(keys, ends - counts, ends):
-            self._blocks[key] = (drawn.positions_m[start:end], drawn.amplitudes[start:end], drawn.labels[start:end],
-                                 location.element[start:end], location.shape_values[start:end])
+            self._runs[key] = (first + int(start), int(end - start))
         self.blocks_drawn += len(keys)
+
+    def _make_room(self, fields: tuple[np.ndarray, ...]) -> None:
+        """Room in the store for the rows of `fields`: dropped blocks' rows are reclaimed once the store is
+        full and they are half of it (the kept blocks copied, in their order, to new arrays), and the store
+        grows by doubling."""
+        rows = len(fields[0])
+        if self._store is None:
+            self._store = _empty_like(fields, max(rows, 1 << 16))
+            return
+        capacity = len(self._store[0])
+        if self._rows_used + rows <= capacity:
+            return
+        kept = sum(count for _, count in self._runs.values())
+        new = _empty_like(fields, max(capacity if 2 * kept < capacity else 2 * capacity, kept + rows))
+        row = 0
+        for key, (first, count) in self._runs.items():
+            for target, field in zip(new, self._store):
+                target[row:row + count] = field[first:first + count]
+            self._runs[key] = (row, count)
+            row += count
+        self._store, self._rows_used = new, row
+
+
+def _empty_like(fields: tuple[np.ndarray, ...], rows: int) -> tuple[np.ndarray, ...]:
+    return tuple(np.empty((rows,) + field.shape[1:], field.dtype) for field in fields)
+
+
+@numba.njit(cache=True, parallel=True)
+def _rows_in_box(first, count, positions, amplitudes, labels, element, shape_values, position, rotation, lower,
+                 upper):
+    """The rows, in run order, of the runs first[r] .. first[r] + count[r] whose positions (phantom frame) lie
+    in the box [lower, upper] of the frame (position, rotation): (positions, amplitudes, labels, element,
+    shape values) of those rows."""
+    n_runs = first.shape[0]
+    scanned = np.zeros(n_runs + 1, np.int64)  # run r's rows are inside[scanned[r]:scanned[r + 1]]
+    scanned[1:] = np.cumsum(count)
+    inside = np.empty(scanned[-1], np.bool_)
+    kept = np.empty(n_runs, np.int64)
+    for r in numba.prange(n_runs):
+        n = 0
+        for j in range(count[r]):
+            p = first[r] + j
+            inside[scanned[r] + j] = inside_oriented_box(positions[p, 0], positions[p, 1], positions[p, 2],
+                                                         position, rotation, lower, upper, 0.0)
+            n += inside[scanned[r] + j]
+        kept[r] = n
+    offsets = np.zeros(n_runs + 1, np.int64)
+    offsets[1:] = np.cumsum(kept)
+    n_out = offsets[-1]
+    out_positions = np.empty((n_out, 3), positions.dtype)
+    out_amplitudes = np.empty(n_out, amplitudes.dtype)
+    out_labels = np.empty(n_out, labels.dtype)
+    out_element = np.empty(n_out, element.dtype)
+    out_shape_values = np.empty((n_out, shape_values.shape[1]), shape_values.dtype)
+    for r in numba.prange(n_runs):
+        row = offsets[r]
+        for j in range(count[r]):
+            p = first[r] + j
+            if inside[scanned[r] + j]:
+                out_positions[row] = positions[p]
+                out_amplitudes[row] = amplitudes[p]
+                out_labels[row] = labels[p]
+                out_element[row] = element[p]
+                out_shape_values[row] = shape_values[p]
+                row += 1
+    return out_positions, out_amplitudes, out_labels, out_element, out_shape_values
 
 
 def deformed_field_of_view(scene: Scene, pose: Pose, displacement_at: Callable[..., np.ndarray],
@@ -143,8 +219,11 @@ def deformed_field_of_view(scene: Scene, pose: Pose, displacement_at: Callable[.
 def warm_up(scene: Scene) -> None:
     """Compile (or load) the kernels a deformed frame runs here, so that no frame pays for it."""
     point, frame = np.zeros((1, 3)), Pose(np.zeros(3), np.eye(3))
-    fetch_blocks(scene, np.zeros((1, 3), np.int64), 1)
-    select_in_box(point, frame, -np.ones(3), np.ones(3))
+    drawn, _ = fetch_blocks(scene, np.zeros((1, 3), np.int64), 1)
+    rows = len(drawn)
+    _rows_in_box(np.zeros(1, np.int64), np.full(1, rows), drawn.positions_m, drawn.amplitudes, drawn.labels,
+                 np.zeros(rows, np.int64), np.zeros((rows, 4)), frame.position_m, frame.rotation, -np.ones(3),
+                 np.ones(3))
     _moved_into_view(point, point, frame.position_m, frame.rotation, -np.ones(3), np.ones(3))
 
 
