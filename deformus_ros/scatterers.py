@@ -111,13 +111,6 @@ def _tissue(scene: Scene, positions, normal_draws, thinning) -> tuple[ScattererS
     return ScattererSet(positions[tissue], normal_draws[tissue] * scene.echogenicity_by_label[labels], labels), tissue
 
 
-def select_in_box(positions_m: np.ndarray, pose: Pose, lower_probe_m, upper_probe_m) -> np.ndarray:
-    """Indices, in order, of the points (phantom frame) inside an oriented box given in the frame of `pose`."""
-    return np.flatnonzero(_inside_all(np.ascontiguousarray(positions_m, dtype=float), pose.position_m,
-                                      np.ascontiguousarray(pose.rotation), np.asarray(lower_probe_m, dtype=float),
-                                      np.asarray(upper_probe_m, dtype=float)))
-
-
 def shadowed(scene: Scene, scatterers: ScattererSet, pose: Pose) -> ScattererSet:
     """The scatterers with those in a shadowing tissue's acoustic shadow at `pose` silenced."""
     if not any(m.shadowing for m in scene.materials):
@@ -250,15 +243,6 @@ def _draw_cell(seed, h, i, j, k, first_slot, count, points, amplitudes, thinning
 def _in_box(point, box_lower, box_upper):
     return (box_lower[0] <= point[0] <= box_upper[0] and box_lower[1] <= point[1] <= box_upper[1]
             and box_lower[2] <= point[2] <= box_upper[2])
-
-
-@numba.njit(cache=True, parallel=True)
-def _inside_all(points, position, rotation, lower, upper):
-    inside = np.empty(points.shape[0], dtype=np.bool_)
-    for p in numba.prange(points.shape[0]):
-        inside[p] = inside_oriented_box(points[p, 0], points[p, 1], points[p, 2], position, rotation, lower, upper,
-                                        0.0)
-    return inside
 
 
 @numba.njit(cache=True)
