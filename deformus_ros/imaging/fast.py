@@ -101,8 +101,7 @@ def fast_iq(xd: Transducer, pos, rc, angles, grid: Grid, elevation: bool, f_numb
     pos, rc = pos[order], rc[order]
     # receive elements any pixel near the scatterer can use (f-number aperture, plus a margin)
     reach = (pos[:, 2] / (2 * f_number) if f_number > 0 else np.full(n, np.inf)) + FAST_APERTURE_MARGIN_M
-    e_lo = np.searchsorted(xd.element_x, pos[:, 0] - reach, side="left").astype(np.int64)
-    e_hi = np.searchsorted(xd.element_x, pos[:, 0] + reach, side="right").astype(np.int64)
+    e_lo, e_hi = xd.elements_within(pos[:, 0], reach)
     # Only the scatterers a coupled element in that aperture hears are sent their transmit field and
     # deposited: the rest add nothing (in order, so the sums stay bit-identical; the band table still spans
     # them all). None heard (no scatterer, no coupled element): silence.

@@ -6,7 +6,7 @@ import math
 import numba
 import numpy as np
 
-from .fast_kernels import fresnel_integrals
+from .fast_kernels import cos_sin_turns, fresnel_integrals
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
@@ -19,8 +19,8 @@ def path_and_weight(positions, reflectivity, kc, small_distance):
     for i in numba.prange(n):
         d = max(math.hypot(positions[i, 2], positions[i, 1]), small_distance)
         depth[i] = d
-        phase = -2.0 * kc * d
-        weight[i] = reflectivity[i] * complex(math.cos(phase), math.sin(phase))
+        cos_phase, sin_phase = cos_sin_turns(-kc * d / math.pi)  # phase -2 kc d
+        weight[i] = complex(reflectivity[i] * cos_phase, reflectivity[i] * sin_phase)
     return depth, weight
 
 
