@@ -371,6 +371,23 @@ def test_fresnel_integrals_match_scipy():
     assert np.max(np.abs(ours_s - s)) < 1e-7
 
 
+def test_elements_within_a_reach_are_what_searchsorted_finds(probe, scene):
+    """The arithmetic element search against searchsorted on the element centres, at random points and
+    reaches and where rounding is closest: at the centres themselves and at the half-pitch edges."""
+    from deformus_ros.imaging.transducer import transducer
+
+    xd = transducer(probe, scene.acquisition)
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.uniform(-30, 30, 20000) * MM, xd.element_x, xd.element_x + xd.pitch / 2,
+                        xd.element_x, [0.0, 1.0, -1.0]])
+    reach = np.concatenate([rng.uniform(0, 20, 20000) * MM, np.zeros(probe.n_elements),
+                            np.full(probe.n_elements, xd.pitch / 2), np.full(probe.n_elements, 3 * xd.pitch),
+                            [np.inf, 0.0, 0.0]])
+    lo, hi = xd.elements_within(x, reach)
+    np.testing.assert_array_equal(lo, np.searchsorted(xd.element_x, x - reach, side="left"))
+    np.testing.assert_array_equal(hi, np.searchsorted(xd.element_x, x + reach, side="right"))
+
+
 def test_preview_transmit_share_matches_scipys_fresnel_integrals(probe, scene):
     """preview's coupled share of each scatterer's transmit, sum over the plane waves of the coupled runs'
     aperture factor over the whole array's (each the Fresnel integrals across its edges), against the same

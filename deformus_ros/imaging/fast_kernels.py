@@ -81,8 +81,7 @@ def receive_and_deposit(buf, tx_samples, tx_weight, samples_per_m, pos, e_lo, e_
 FRESNEL_TABLE_LIMIT = 3.0  # |x| below it: the table; above it: the asymptotic expansion (error < 1e-7)
 FRESNEL_TABLE_STEP = 1.0 / 128
 _FRESNEL_NODES = np.arange(0.0, FRESNEL_TABLE_LIMIT + 2 * FRESNEL_TABLE_STEP, FRESNEL_TABLE_STEP)
-_FRESNEL_SIN, _FRESNEL_COS = scipy.special.fresnel(_FRESNEL_NODES)
-FRESNEL_C, FRESNEL_S = _FRESNEL_COS.copy(), _FRESNEL_SIN.copy()
+FRESNEL_S, FRESNEL_C = scipy.special.fresnel(_FRESNEL_NODES)
 # d/dx (C + i S) = exp(i pi x^2 / 2), exact
 FRESNEL_C_SLOPE, FRESNEL_S_SLOPE = np.cos(0.5 * np.pi * _FRESNEL_NODES ** 2), np.sin(0.5 * np.pi * _FRESNEL_NODES ** 2)
 _FRESNEL_LAST_NODE = len(_FRESNEL_NODES) - 2
@@ -109,7 +108,7 @@ def cos_sin_turns(turns):
 
 
 # error_model="numpy": without Python's zero-division checks (there is no division by zero here: |x| >= 3
-# where it divides) the loop compiles to SIMD instructions, 1.7x faster on the preview's transmit shares
+# where it divides) the loop compiles to SIMD instructions, 1.6x faster on the preview's transmit shares
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def fresnel_integrals(x, out_c, out_s):
     """C(x) + i S(x), the Fresnel integrals int_0^x exp(i pi t^2 / 2) dt, of each x -> out_c, out_s; to

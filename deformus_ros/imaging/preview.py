@@ -112,7 +112,7 @@ def coupling_weight(xd: Transducer, pos, angles, f_number: float, coupled) -> np
     n_el = len(xd.element_x)
     reach = pos[:, 2] / (2 * f_number) if f_number > 0 else np.full(len(pos), np.inf)
     e_lo, e_hi = xd.elements_within(pos[:, 0], reach)
-    nearest = np.minimum(xd.elements_within(pos[:, 0], 0.0)[0], n_el - 1)
+    nearest = np.minimum(xd.elements_below(pos[:, 0]), n_el - 1)
     # a scatterer too shallow for any element's aperture takes the coupling of the element above it
     e_lo, e_hi = np.where(e_hi > e_lo, e_lo, nearest), np.where(e_hi > e_lo, e_hi, nearest + 1)
     count = np.concatenate([[0.0], np.cumsum(coupled)])

@@ -48,17 +48,17 @@ class Transducer:
         return float(self.element_x[1] - self.element_x[0]) if len(self.element_x) > 1 else self.element_width
 
     def elements_within(self, x, reach):
-        """[lo, hi) of the elements whose centres lie within `reach` of x (arrays alike): what searchsorted
-        on element_x gives (left, right), 4x faster for a frame's scatterers: estimated from the uniform
-        pitch, then corrected by one element where rounding put an end beside a centre."""
+        """[lo, hi) of the elements whose centres lie within `reach` of x (arrays alike)."""
         x = np.asarray(x, dtype=float)
-        return self._first_beyond(x - reach, np.less), self._first_beyond(x + reach, np.less_equal)
+        return self.elements_below(x - reach), self.elements_below(x + reach, inclusive=True)
 
-    def _first_beyond(self, value, before):
-        """The first element j with not before(element_x[j], value): searchsorted, left (np.less) or right
-        (np.less_equal)."""
+    def elements_below(self, value, inclusive: bool = False):
+        """How many element centres lie below `value` (at or below it, `inclusive`): searchsorted on
+        element_x, left (right), 4x faster for a frame's scatterers: estimated from the uniform pitch, then
+        corrected by one element where rounding put the estimate beside a centre."""
         n, centres = len(self.element_x), self.element_x
-        j = np.clip(np.ceil((value - centres[0]) / self.pitch), 0, n).astype(np.int64)
+        before = np.less_equal if inclusive else np.less
+        j = np.clip(np.ceil((np.asarray(value, dtype=float) - centres[0]) / self.pitch), 0, n).astype(np.int64)
         j = np.where((j > 0) & ~before(centres[np.maximum(j - 1, 0)], value), j - 1, j)
         return np.where((j < n) & before(centres[np.minimum(j, n - 1)], value), j + 1, j)
 
