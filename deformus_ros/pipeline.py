@@ -207,7 +207,7 @@ class Simulator:
     def deform(self, pose: Pose) -> "Deformation":
         """Stages B and C for one pose: back-projection, the contact solve if it touches, and the scatterers
         in view moved by it. `render` images them; a caller may run the two in separate threads (a pipeline
-        of frames, its two halves of similar cost)."""
+        of frames)."""
         from .backprojection import back_project
         check_pose_near_phantom(self.scene, pose)
         check_beam_into_tissue(pose)
