@@ -247,8 +247,8 @@ def latency(quick: bool):
     return [{k: r[k] for k in keys} for r in results], [
         "The node as its own process (console script), tracker and viewer in the bench process, "
         f"{results[0]['seconds']:g} s of a 30 Hz pose stream sweeping +-8 mm with 0-3 mm indentation; "
-        "pipeline = the next pose's mechanics overlaps this pose's imaging. The coarse mesh trades accuracy "
-        "for speed (section 'FEM mesh level' has its errors)."]
+        "pipeline = the next pose's mechanics and scatterer motion overlap this pose's imaging. The coarse mesh "
+        "trades accuracy for speed (section 'FEM mesh level' has its errors)."]
 
 
 def sweep(quick: bool):
