@@ -190,4 +190,7 @@ def warm_up(probe: Probe, acquisition: Acquisition, preset=None) -> float:
     points = np.array([[0.0, 0.0, z_mid], [1e-3, 5e-4, z_mid], [-1e-3, -5e-4, z_mid + 1e-3]])
     for elevation in (True, False):
         simulate_image(points, np.ones(3), probe, acquisition, preset, elevation=elevation)
+    # a probe touching with part of its face: the coupled runs' kernels (preview's transmit share) too
+    one_end = np.arange(probe.n_elements) < probe.n_elements // 2
+    simulate_image(points, np.ones(3), probe, acquisition, preset, coupled_elements=one_end)
     return time.perf_counter() - t
