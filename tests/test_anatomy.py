@@ -265,9 +265,13 @@ def test_probe_pressed_on_the_top_of_a_cylinder_deforms_it_symmetrically(cylinde
     result = contact.solve_contact(mechanics, scene.probe, pose, back_project(scene.probe, scene.skin, pose), None)
     result.require_sound()
     tangent = np.array([normal[2], 0.0, -normal[0]])
+    # The body is the same at every y, so each side's displacement is averaged along y across the probe's
+    # footprint: a single point's carries the tetrahedra's own asymmetry, about 5 % at 8 mm (plain P1 or
+    # volume patches alike), and the check would test the mesh, not the contact.
+    along_y = np.linspace(-2.5e-3, 2.5e-3, 11)[:, None] * np.array([0.0, 1.0, 0.0])
     for offset, below in ((4e-3, 2e-3), (8e-3, 2e-3), (6e-3, 6e-3), (12e-3, 3e-3)):
         left, right = (displacement_at(mechanics, result.point_displacement_m,
-                                       (touching + side * offset * tangent - below * normal)[None])[0]
+                                       touching + side * offset * tangent - below * normal + along_y).mean(axis=0)
                        for side in (-1, 1))
         assert left @ normal == pytest.approx(right @ normal, rel=0.05)
         assert left @ tangent == pytest.approx(-(right @ tangent), rel=0.12)

@@ -85,8 +85,14 @@ def test_near_incompressible_tissue_selects_quadratic_elements(scene_path):
 
 
 def test_volume_patches_are_for_linear_tetrahedra_and_bounded(scene_path):
-    assert load_scene(scene_path).mesh.elements_per_volume_patch == 1
-    assert load_scene(scene_path, ["mesh.elements_per_volume_patch=4"]).mesh.elements_per_volume_patch == 4
+    # on by default for linear tetrahedra, but for the coarse level (speed over accuracy)
+    assert load_scene(scene_path).mesh.elements_per_volume_patch == 4
+    assert load_scene(scene_path, ["mesh.level=fine"]).mesh.elements_per_volume_patch == 4
+    assert load_scene(scene_path, ["mesh.level=coarse"]).mesh.elements_per_volume_patch == 1
+    assert load_scene(scene_path, ["mesh.element_order=2"]).mesh.elements_per_volume_patch == 1
+    assert load_scene(scene_path, ["mesh.elements_per_volume_patch=1"]).mesh.elements_per_volume_patch == 1
+    assert load_scene(scene_path, ["mesh.level=coarse", "mesh.elements_per_volume_patch=4"]
+                      ).mesh.elements_per_volume_patch == 4
     with pytest.raises(SceneError, match="elements_per_volume_patch: got 4 with element_order 2"):
         load_scene(scene_path, ["mesh.element_order=2", "mesh.elements_per_volume_patch=4"])
     with pytest.raises(SceneError, match="elements_per_volume_patch"):

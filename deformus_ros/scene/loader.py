@@ -230,9 +230,11 @@ def scene_from_dict(raw: dict, source: str = "<dict>") -> Scene:
     # Linear tetrahedra need two across a thin wall to bend it (one gives a lumen squeezed 20 % too little);
     # one quadratic element bends it as well as finer ones do, and the coarse level trades accuracy for speed.
     across = 2 if order == 1 and level != "coarse" else 0
-    # Four linear tetrahedra a volume patch come within 1-2 % in force of a converged solution on the default
-    # mesh (one: 6 % too stiff), but not yet by default: README, "Volume patches", says what they still break.
-    patch = me.get("elements_per_volume_patch", "int", 1, lambda v: 1 <= v <= 16,
+    # Linear tetrahedra lock at the tissue's nu = 0.45: the default mesh pressed 6 % too stiffly with each
+    # element its own volume, and comes within 1 % in force of a converged solution with four a volume patch,
+    # for 1.2-1.4x the field recovery's time; the coarse level keeps each element's own (speed over accuracy).
+    patch = me.get("elements_per_volume_patch", "int", 4 if order == 1 and level != "coarse" else 1,
+                   lambda v: 1 <= v <= 16,
                    "an integer in [1, 16] (1: each element its own volume)")
     if order == 2 and patch != 1:
         raise SceneError(f"{source}: mesh.elements_per_volume_patch: got {patch} with element_order 2, expected 1: "

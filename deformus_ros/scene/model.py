@@ -177,8 +177,10 @@ class MeshSettings:
     # stiffly with one; 0 for quadratic ones and the coarse level).
     elements_across_wall: int
     # Linear tetrahedra share their volume change over patches of this many (`mechanics/volume_patches.py`),
-    # so nearly incompressible tissue does not lock them; 1: each its own (plain P1). Quadratic ones: 1.
-    elements_per_volume_patch: int = 1
+    # so nearly incompressible tissue does not lock them; 1: each its own (plain P1). No default here either:
+    # the loader's is 4 for linear tetrahedra at the default and fine levels, 1 at the coarse level and for
+    # quadratic ones.
+    elements_per_volume_patch: int
 
 
 @dataclass(frozen=True)
