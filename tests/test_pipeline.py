@@ -304,16 +304,17 @@ def test_every_frame_reports_its_strain_and_flags_a_linear_one_beyond_the_limit(
 
 def test_the_linear_model_is_refused_where_it_folds_the_tissue_whatever_the_mesh(scene, scene_path):
     """Sec. 3.2 with friction carried from frame to frame, and untilted presses, at the coarse and default
-    levels. Elements under the touching end invert at 3.9 mm on the default mesh and not at all on the coarse
-    one (where that happens depends on where the nodes fall); averaged over 3 mm cubes the strain agrees
-    between the two, and the refusal follows det F averaged the same way: both serve the whole sequence
-    (strained beyond the limit, flagged; the inverted elements reported) and 8 mm untilted, and both refuse
-    14 mm, where the linear solution folds the tissue over."""
+    levels, both with the default level's volume patches (so that only the mesh differs: the coarse level's
+    own plain P1 presses 10 % harder). Elements under the touching end invert at 3.9 mm on the default mesh
+    and not there on the coarse one (where that happens depends on where the nodes fall); averaged over 3 mm
+    cubes the strain agrees between the two, and the refusal follows det F averaged the same way: both serve
+    the whole sequence (strained beyond the limit, flagged; the inverted elements reported) and 8 mm
+    untilted, and both refuse 14 mm, where the linear solution folds the tissue over."""
     from deformus_ros.recording import frame_diagnostics
     from deformus_ros.trajectory import paper_indentation_sequence
     strains, inverted = {}, {}
     for level in ("coarse", "default"):
-        level_scene = load_scene(scene_path, [f"mesh.level={level}"])
+        level_scene = load_scene(scene_path, [f"mesh.level={level}", "mesh.elements_per_volume_patch=4"])
         sim = Simulator(level_scene, PRESET)
         sequence = [sim.deform(p.to_pose()) for p in paper_indentation_sequence(level_scene, frames=6)[1:]]
         strains[level] = np.array([d.strain for d in sequence])
