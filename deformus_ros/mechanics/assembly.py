@@ -76,8 +76,9 @@ class Mechanics:
 
     def single_precision_factor(self) -> Factorisation:
         """The stiffness factorised in single precision. A solve reads the whole factor from memory, so half
-        the bytes take about two thirds of the time (82 -> 54 ms on the default mesh, 2 cores; 63 ms with the
-        residual's check); it recovers every frame's field and preconditions the neo-Hookean tangent solves."""
+        the bytes take about two thirds of the time (82 -> 54 ms on the default mesh with each element its own
+        volume, 2 cores; 63 ms with the residual's check); it recovers every frame's field and preconditions
+        the neo-Hookean tangent solves."""
         return self._factorised("single", single_precision=True)
 
     def _factorised(self, name: str, single_precision: bool) -> Factorisation:

@@ -2,8 +2,9 @@
 
 A linear tetrahedron has one volume change, and a mesh has about five and a half elements per node: holding
 every element's volume costs more constraints than a nearly incompressible solid has unknowns to meet them,
-so P1 locks. At the phantom's nu = 0.45 (lambda = 9 mu) the default mesh, plain, presses 6 % too stiffly and squeezes
-the lumen 7 % too little against converged quadratic elements (docs/bench-report.md, "FEM mesh levels").
+so P1 locks. At the phantom's nu = 0.45 (lambda = 9 mu) the default mesh, each element its own volume, presses
+6 % too stiffly and squeezes the lumen 7 % too little against converged quadratic elements (README, "FEM mesh
+levels").
 
 The volumetric term is therefore taken over patches of a few face-neighbouring elements of one material
 (the F-bar-patch idea: de Souza Neto, Pires and Owen, Int. J. Numer. Meth. Eng. 62 (2005) 353-383): the

@@ -227,14 +227,14 @@ def scene_from_dict(raw: dict, source: str = "<dict>") -> Scene:
     stiffest_nu = max((m.poisson_ratio for m in materials if not m.void), default=0.0)
     level = me.get("level", "str", "default", lambda v: v in MESH_LEVELS, f"one of {MESH_LEVELS}")
     order = me.get("element_order", "int", 2 if stiffest_nu >= 0.49 else 1, lambda v: v in (1, 2), "1 or 2")
-    # Linear tetrahedra need two across a thin wall to bend it (one gives a lumen squeezed 20 % too little);
-    # one quadratic element bends it as well as finer ones do, and the coarse level trades accuracy for speed.
-    across = 2 if order == 1 and level != "coarse" else 0
-    # Linear tetrahedra lock at the tissue's nu = 0.45: the default mesh pressed 6 % too stiffly with each
-    # element its own volume, and comes within 1 % in force of a converged solution with four a volume patch,
-    # for 1.2-1.4x the field recovery's time; the coarse level keeps each element's own (speed over accuracy).
-    patch = me.get("elements_per_volume_patch", "int", 4 if order == 1 and level != "coarse" else 1,
-                   lambda v: 1 <= v <= 16,
+    # The coarse level trades accuracy for speed; at the others linear tetrahedra are meshed and formulated
+    # to agree with converged quadratic ones. They need two across a thin wall to bend it (one gives a lumen
+    # squeezed 20 % too little; one quadratic element bends it as well as finer ones do), and they lock at the
+    # tissue's nu = 0.45 unless they share their volume change: four a volume patch come within 1 % in force
+    # (each its own: 6 % too stiff), for about 1.4x the field recovery's time.
+    accurate_linear = order == 1 and level != "coarse"
+    across = 2 if accurate_linear else 0
+    patch = me.get("elements_per_volume_patch", "int", 4 if accurate_linear else 1, lambda v: 1 <= v <= 16,
                    "an integer in [1, 16] (1: each element its own volume)")
     if order == 2 and patch != 1:
         raise SceneError(f"{source}: mesh.elements_per_volume_patch: got {patch} with element_order 2, expected 1: "
