@@ -106,7 +106,8 @@ PARAMETERS = {
     "diagnostics_period_s": (1.0, _descriptor("diagnostics and log-throttling period; also the recording's "
                                               "flush period", _D, read_only=False, low=0.05, high=3600.0)),
     "markers": (True, _descriptor("publish the probe and deformed-vessel markers", _B, read_only=False)),
-    "pipeline": (True, _descriptor("two stages: the next pose's mechanics and scatterer motion overlap this pose's imaging", _B)),
+    "pipeline": (True, _descriptor("two stages: the next pose's mechanics and scatterer motion overlap this "
+                                   "pose's imaging", _B)),
     "live_view": (False, _descriptor("serve image, markers and wrench to Foxglove over a WebSocket (no ROS "
                                      "needed on the viewer's side; needs foxglove-sdk)", _B)),
     "live_view_host": ("127.0.0.1", _descriptor("address the live view listens on (localhost only by default)",
