@@ -16,7 +16,7 @@ from deformus_ros.mechanics import condensation, contact, solver
 from deformus_ros.mechanics.fields import displacement_at
 from deformus_ros.mechanics.mesh import build_mesh
 from deformus_ros.pose import tilted_pose_mm
-from deformus_ros.scene import scene_from_dict
+from deformus_ros.scene import load_scene, scene_from_dict
 
 
 pytestmark = pytest.mark.usefixtures("isolated_fem_cache")
@@ -182,6 +182,36 @@ def test_condensed_solve_equals_full_solve(coarse_phantom):
     assert np.abs(full - condensed).max() < fem.RECOVERY_RESIDUAL_TOLERANCE * scale
     normal_force = np.einsum("ij,ij->i", result.nodal_forces_n[active], normal)
     assert np.abs(-solution[len(free):] - normal_force).max() < 1e-8 * np.abs(normal_force).max()
+
+
+def test_the_field_is_recovered_in_the_precision_that_resolves_the_stiffness(coarse_phantom, scene_path,
+                                                                           monkeypatch):
+    """Single precision where it resolves the stiffness, double for tissue bonded to a bone-stiff vessel wall
+    (18 GPa, nearly a million times the tissue), whose single-precision solves miss the residual tolerance
+    however often refined: either way one solve a frame, within the tolerance."""
+    _, soft = coarse_phantom
+    stiff = fem.precompute(load_scene(scene_path, ["mesh.level=coarse",
+                                                   "materials.vessel_wall.youngs_modulus_kPa=18000000"]))
+    top = soft.top_points_m
+    pressed = np.linalg.norm(top[:, :2] - [6e-3, 0.0], axis=1) < 5e-3  # off the centre the factor was chosen at
+    points, forces = soft.top_points[pressed], np.outer(soft.top_load_area_m2[pressed], [0.0, 0.0, -1e3])
+    load = np.zeros(soft.stiffness.shape[0])
+    load[soft.point_dofs[points].ravel()] = forces.ravel()
+    single = solver.Factorisation(stiff.free_stiffness, single_precision=True)
+    assert fem._refined_solve(stiff.free_stiffness, single, load[stiff.free_dofs]) is None
+    del single
+    for mechanics, single_precision in ((soft, True), (stiff, False)):
+        factor = mechanics.recovery_factor()
+        assert factor.single_precision == single_precision
+        solves = []
+        real_solve = factor.solve
+        monkeypatch.setattr(factor, "solve", lambda rhs: solves.append(1) or real_solve(rhs))
+        u = np.zeros(mechanics.stiffness.shape[0])
+        u[mechanics.point_dofs] = mechanics.displacement_from_forces(points, forces)
+        free = mechanics.free_dofs
+        residual = load[free] - mechanics.free_stiffness @ u[free]
+        assert len(solves) == 1
+        assert np.linalg.norm(residual) <= fem.RECOVERY_RESIDUAL_TOLERANCE * np.linalg.norm(load[free])
 
 
 def test_precompute_is_cached_and_frames_are_deterministic(coarse_phantom, scene_path):

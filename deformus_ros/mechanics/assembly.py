@@ -34,6 +34,7 @@ FEM_FORMAT_VERSION = 4
 # checks never see this error.
 RECOVERY_RESIDUAL_TOLERANCE = 5e-4
 MAX_RECOVERY_REFINEMENTS = 2
+PRESS_LOAD_RADIUS_M = 10e-3
 SUPPORTS = ("fixed", "roller")
 _MEMORY: dict[str, "Mechanics"] = {}
 
@@ -70,22 +71,36 @@ class Mechanics:
         return self._runtime["free"]
 
     def factorisation(self) -> Factorisation:
-        """The stiffness factorised in double precision: built only where a single-precision recovery misses
-        its residual tolerance (`displacement_from_forces`)."""
-        return self._factorised("factor", single_precision=False)
+        """The stiffness factorised in double precision: the recovery factor where single precision does not
+        resolve this stiffness, else built only where a frame's recovery misses its residual tolerance
+        (`displacement_from_forces`)."""
+        if "double" not in self._runtime:
+            self._runtime["double"] = Factorisation(self.free_stiffness)
+        return self._runtime["double"]
 
-    def single_precision_factor(self) -> Factorisation:
-        """The stiffness factorised in single precision. A solve reads the whole factor from memory, so half
-        the bytes take about two thirds of the time (82 -> 54 ms on the default mesh with each element its own
-        volume, 2 cores; 63 ms with the residual's check); it recovers every frame's field and preconditions
-        the neo-Hookean tangent solves."""
-        return self._factorised("single", single_precision=True)
+    def recovery_factor(self) -> Factorisation:
+        """The factorised stiffness that recovers every frame's field and preconditions the neo-Hookean
+        tangent solves: in single precision, where it resolves this stiffness — a solve reads the whole factor
+        from memory, so half the bytes take about two thirds of the time (82 -> 54 ms on the default mesh with
+        each element its own volume, 2 cores) — and in double where it does not. Chosen once, by whether the
+        single-precision factor reaches the recovery's residual tolerance for a press at the skin's centre
+        (`_press_load`): tissue bonded to bone, a million times stiffer, leaves its solves 7 % off, where
+        every frame would spend three solves in vain before falling back to double."""
+        if "recovery" not in self._runtime:
+            single = Factorisation(self.free_stiffness, single_precision=True)
+            if _refined_solve(self.free_stiffness, single, self._press_load()[self.free_dofs]) is None:
+                single = None  # one factorisation in memory at a time (nu = 0.4999 within 4 GiB)
+            self._runtime["recovery"] = self.factorisation() if single is None else single
+        return self._runtime["recovery"]
 
-    def _factorised(self, name: str, single_precision: bool) -> Factorisation:
-        """The free-DOF stiffness factorised once per process and precision."""
-        if name not in self._runtime:
-            self._runtime[name] = Factorisation(self.free_stiffness, single_precision=single_precision)
-        return self._runtime[name]
+    def _press_load(self) -> np.ndarray:
+        """Nodal forces (n_dofs,) of a unit traction along -z on the skin within PRESS_LOAD_RADIUS_M of its
+        centre in x, y: a load like a probe's."""
+        top = self.top_points_m
+        pressed = np.linalg.norm(top[:, :2] - top[:, :2].mean(axis=0), axis=1) <= PRESS_LOAD_RADIUS_M
+        load = np.zeros(self.stiffness.shape[0])
+        load[self.point_dofs[self.top_points[pressed], 2]] = -self.top_load_area_m2[pressed]
+        return load
 
     @property
     def free_stiffness(self) -> sp.csr_matrix:
@@ -97,22 +112,15 @@ class Mechanics:
     def displacement_from_forces(self, points: np.ndarray, forces_n: np.ndarray) -> np.ndarray:
         """Displacement of every point (P x 3) under nodal forces (B x 3) on the points `points` (B,).
 
-        Solved with the single-precision factor, its residual computed in double: accepted at a relative
-        residual below RECOVERY_RESIDUAL_TOLERANCE, else refined (each step one more single-precision solve
-        of the residual), and solved with the double-precision factor if MAX_RECOVERY_REFINEMENTS do not
-        reach it (near-incompressible tissue, whose stiffness single precision cannot resolve)."""
+        Solved with the recovery factor, its residual computed in double: accepted at a relative residual
+        below RECOVERY_RESIDUAL_TOLERANCE, else refined (each step one more solve of the residual), and
+        solved with the double-precision factor if MAX_RECOVERY_REFINEMENTS do not reach it (a load that
+        single precision resolves less well than the press that chose it)."""
         load = np.zeros(self.stiffness.shape[0])
         load[self.point_dofs[points].ravel()] = np.asarray(forces_n, dtype=float).ravel()
         rhs = load[self.free_dofs]
-        stiffness, factor = self.free_stiffness, self.single_precision_factor()
-        solution = factor.solve(rhs)
-        threshold = RECOVERY_RESIDUAL_TOLERANCE * np.linalg.norm(rhs)
-        for _ in range(MAX_RECOVERY_REFINEMENTS + 1):
-            residual = rhs - stiffness @ solution
-            if np.linalg.norm(residual) <= threshold:
-                break
-            solution = solution + factor.solve(residual)
-        else:
+        solution = _refined_solve(self.free_stiffness, self.recovery_factor(), rhs)
+        if solution is None:
             solution = self.factorisation().solve(rhs)
         u = np.zeros(self.stiffness.shape[0])
         u[self.free_dofs] = solution
@@ -153,13 +161,28 @@ def precompute(scene: Scene, *, bottom_support: str = "fixed",
             _save(path, mechanics)
     # A frame's field recovery and point location need these; pay for them at start, not in frame 1.
     start = time.perf_counter()
-    mechanics.single_precision_factor()
+    mechanics.recovery_factor()
     mechanics.seconds["factorise"] = time.perf_counter() - start
     prepare_point_location(mechanics)
     _compile_field_kernels(mechanics)
     if use_cache:
         _MEMORY[key] = mechanics
     return mechanics
+
+
+def _refined_solve(stiffness: sp.csr_matrix, factor: Factorisation, rhs: np.ndarray) -> np.ndarray | None:
+    """The factor's solution of stiffness x = rhs, refined (each step a solve of the residual) up to
+    MAX_RECOVERY_REFINEMENTS times until its relative residual, computed in double, is below
+    RECOVERY_RESIDUAL_TOLERANCE; None where it does not get there."""
+    solution = factor.solve(rhs)
+    threshold = RECOVERY_RESIDUAL_TOLERANCE * np.linalg.norm(rhs)
+    for refinement in range(MAX_RECOVERY_REFINEMENTS + 1):
+        residual = rhs - stiffness @ solution
+        if np.linalg.norm(residual) <= threshold:
+            return solution
+        if refinement < MAX_RECOVERY_REFINEMENTS:
+            solution = solution + factor.solve(residual)
+    return None
 
 
 def _compile_field_kernels(mechanics: Mechanics) -> None:

@@ -276,7 +276,7 @@ class _TileSolver:
         self.free[mechanics.free_dofs] = True
         self.tile_dofs = mechanics.point_dofs[tile.points]  # (B, 3)
         self.contact_points, self.chord_allowance_m = skin_contact_points(mechanics, tile, fillet_radius_m)
-        self.factor = mechanics.single_precision_factor()
+        self.factor = mechanics.recovery_factor()
         stiffness_scale_n_m = float(mechanics.stiffness.diagonal()[self.tile_dofs].mean())
         self.penalty_n_m = PENALTY_FACTOR * stiffness_scale_n_m
         self.max_penalty_n_m = PENALTY_FACTOR ** 4 * stiffness_scale_n_m

@@ -111,9 +111,10 @@ class Factorisation:
     """A factorised symmetric positive definite matrix: `solve(rhs)`.
 
     `single_precision`: the factor in 32-bit floats (about 3e-5 relative error on the default mesh): for a
-    caller that checks its residual or only preconditions (`Mechanics.single_precision_factor`)."""
+    caller that checks its residual or only preconditions (`Mechanics.recovery_factor`)."""
 
     def __init__(self, matrix: sp.csr_matrix, single_precision: bool = False):
+        self.single_precision = single_precision and _PARDISO is not None
         if _PARDISO is not None:
             self._solver = _Pardiso(sp.triu(matrix, format="csr"), single_precision=single_precision)
             self.solve = self._solver.solve
