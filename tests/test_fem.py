@@ -315,6 +315,23 @@ def test_scipy_fallback_gives_the_pardiso_numbers(scene_path, monkeypatch):
     assert np.abs(fallback_u - pardiso_u).max() < 1e-8 * np.abs(pardiso_u).max()
 
 
+def test_a_tile_condensed_through_the_patches_pressures_is_the_patched_stiffness_own(scene_path, monkeypatch):
+    """With volume patches a tile is condensed from the mixed form, one pressure a patch eliminated with the
+    interior: the same Schur complement as the patched stiffness's own, with PARDISO and with SuperLU."""
+    mechanics = fem.precompute(load_scene(scene_path, ["mesh.level=coarse", "mesh.elements_per_volume_patch=4"]))
+    assert len(mechanics.patch_lame_lambda_pa) == mechanics.element_patch.max() + 1
+    top = mechanics.top_points_m
+    points = mechanics.top_points[np.linalg.norm(top[:, :2], axis=1) < 4e-3]
+    tile_dofs = mechanics.point_dofs[points].ravel()
+    interior = np.setdiff1d(mechanics.free_dofs, tile_dofs)
+    patched = solver.spd_inverse(solver.schur_complement(mechanics.stiffness, np.concatenate([interior, tile_dofs]),
+                                                         len(tile_dofs)))
+    scale = np.abs(patched).max()
+    assert np.abs(condensation._condense(mechanics, points) - patched).max() < 1e-10 * scale
+    monkeypatch.setattr(solver, "_PARDISO", None)
+    assert np.abs(condensation._condense(mechanics, points) - patched).max() < 1e-8 * scale
+
+
 def test_volume_patches_are_small_connected_groups_of_one_material(coarse_phantom):
     from deformus_ros.mechanics.volume_patches import _face_neighbours, volume_patches
     _, mechanics = coarse_phantom

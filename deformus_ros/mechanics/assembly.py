@@ -24,9 +24,9 @@ from .fields import (P2_LOCAL_EDGES, averaged_deformation, deformation_gradient_
                      prepare_point_location)
 from .mesh import TetMesh, build_mesh, mesh_key
 from .solver import Factorisation
-from .volume_patches import patch_volumetric_stiffness, volume_patches
+from .volume_patches import patch_lame_lambda, volume_constraint, volume_patches
 
-FEM_FORMAT_VERSION = 4
+FEM_FORMAT_VERSION = 5
 # A recovered field is accepted at this relative residual |f - K u| / |f|. In one single-precision solve the
 # default mesh reaches 0.6-1.2e-4 along the freehand sweep, where the displacement's error is 0.3-2e-4 of its
 # largest value (at most 0.6 um: a three-hundredth of a wavelength, far below what moves speckle). The contact
@@ -47,6 +47,9 @@ class Mechanics:
     points_m: np.ndarray  # (P, 3) finite-element nodes: mesh vertices, then edge midpoints for P2
     element_points: np.ndarray  # (M, 4 or 10) point indices per element (vertices, then P2_LOCAL_EDGES)
     element_patch: np.ndarray  # (M,) each element's volume patch (`volume_patches.py`; its own for P2)
+    # (patches,) each patch's lambda where the stiffness takes the volume term over patches
+    # (`volume_patches.volume_constraint`); empty where each element takes its own (P2, one a patch)
+    patch_lame_lambda_pa: np.ndarray
     point_dofs: np.ndarray  # (P, 3) global DOF of each point's x, y, z displacement
     stiffness: sp.csr_matrix  # full K (reactions at the support need the fixed rows)
     fixed_dofs: np.ndarray
@@ -243,15 +246,18 @@ def _build(scene: Scene, tet_mesh: TetMesh, bottom_support: str, key: str, use_c
     else:
         points, element_points, point_dofs = mesh.p.T.copy(), t.copy(), basis.nodal_dofs.T.copy()
 
+    patch_lambda = np.zeros(0)
     if not pointwise_volume:
-        stiffness = (stiffness + patch_volumetric_stiffness(points, element_points, point_dofs, lame_lambda,
-                                                            patch)).tocsr()
+        patch_lambda = patch_lame_lambda(points, element_points, lame_lambda, patch)
+        constraint = volume_constraint(points, element_points, point_dofs, patch, patch_lambda)
+        stiffness = (stiffness + constraint.T @ constraint).tocsr()
         seconds["assembly"] = time.perf_counter() - start
     fixed_dofs = _support_dofs(points, point_dofs, scene.box, bottom_support)
     area, load_area = _top_areas(mesh, points, order, scene.skin.on_skin(mesh.p.T))
     top = np.flatnonzero(area > 0)  # every point of a skin facet carries some of its area
     return Mechanics(key=key, mesh=tet_mesh, order=order, points_m=points, element_points=element_points,
-                     element_patch=patch, point_dofs=point_dofs, stiffness=stiffness, fixed_dofs=fixed_dofs,
+                     element_patch=patch, patch_lame_lambda_pa=patch_lambda, point_dofs=point_dofs,
+                     stiffness=stiffness, fixed_dofs=fixed_dofs,
                      top_points=top, top_nodal_area_m2=area[top], top_load_area_m2=load_area[top],
                      seconds=seconds, use_cache=use_cache)
 
@@ -300,8 +306,8 @@ def _top_areas(mesh, points: np.ndarray, order: int, on_skin: np.ndarray) -> tup
 
 
 # --------------------------------------------------------------------------------------------- cache
-_ARRAYS = ("points_m", "element_points", "element_patch", "point_dofs", "fixed_dofs", "top_points",
-           "top_nodal_area_m2", "top_load_area_m2")
+_ARRAYS = ("points_m", "element_points", "element_patch", "patch_lame_lambda_pa", "point_dofs", "fixed_dofs",
+           "top_points", "top_nodal_area_m2", "top_load_area_m2")
 
 
 def _save(path, mechanics: Mechanics) -> None:

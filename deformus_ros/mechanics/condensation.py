@@ -26,10 +26,12 @@ from functools import cached_property
 
 import numba
 import numpy as np
+import scipy.sparse as sp
 
 from ..paths import cache_dir
 from .assembly import Mechanics
 from .solver import schur_complement, spd_inverse
+from .volume_patches import volume_constraint
 
 TILE_PITCH_M = 10e-3
 TILE_EXTENT_STEP_M = 5e-3
@@ -37,7 +39,7 @@ TILE_EXTENT_STEP_M = 5e-3
 # laterally) sits mid-step of the extension ladder, so hand tremor does not flip a sweep between tile sizes.
 TILE_MARGIN_M = 4.5e-3
 MAX_TILES_IN_MEMORY = 3
-TILE_FORMAT_VERSION = 3
+TILE_FORMAT_VERSION = 4
 _LOCK = threading.Lock()  # the node prepares tiles in one thread while another solves
 
 
@@ -154,10 +156,25 @@ def _load_or_build(mechanics: Mechanics, index) -> ContactTile:
 
 
 def _condense(mechanics: Mechanics, points: np.ndarray) -> np.ndarray:
-    """C = S^-1, S the Schur complement of the free stiffness onto the points' DOFs."""
-    tile_dofs = mechanics.point_dofs[points].ravel()
-    free = np.ones(mechanics.stiffness.shape[0], dtype=bool)
-    free[mechanics.fixed_dofs] = False
-    free[tile_dofs] = False
-    order = np.concatenate([np.flatnonzero(free), tile_dofs])
-    return spd_inverse(schur_complement(mechanics.stiffness, order, len(tile_dofs)))
+    """C = S^-1, S the Schur complement of the free stiffness onto the points' DOFs.
+
+    Where the stiffness takes the volume term over patches, K = K_shear + G^T G (`volume_constraint`), S is
+    that of the mixed form [[K_shear, G^T], [G, -I]] with one pressure unknown a patch: eliminating the
+    pressures gives K back, so S is the same to round-off, but the factor couples a patch's nodes through
+    its pressure instead of each with every other, and fills in less (9.2 against 11.8 s for a tile of 825
+    points on the default mesh, 2 cores)."""
+    stiffness, tile_dofs = mechanics.stiffness, mechanics.point_dofs[points].ravel()
+    interior = np.ones(stiffness.shape[0], dtype=bool)
+    interior[mechanics.fixed_dofs] = False
+    interior[tile_dofs] = False
+    interior = np.flatnonzero(interior)
+    if not len(mechanics.patch_lame_lambda_pa):
+        order = np.concatenate([interior, tile_dofs])
+        return spd_inverse(schur_complement(stiffness, order, len(tile_dofs)))
+    constraint = volume_constraint(mechanics.points_m, mechanics.element_points, mechanics.point_dofs,
+                                   mechanics.element_patch, mechanics.patch_lame_lambda_pa)
+    n_patches = constraint.shape[0]
+    mixed = sp.bmat([[stiffness - constraint.T @ constraint, constraint.T],
+                     [constraint, -sp.identity(n_patches)]], format="csr")
+    order = np.concatenate([interior, stiffness.shape[0] + np.arange(n_patches), tile_dofs])
+    return spd_inverse(schur_complement(mixed, order, len(tile_dofs), definite=False))

@@ -43,13 +43,16 @@ def backend() -> str:
 
 
 class _Pardiso:
-    """Thin ctypes handle on MKL PARDISO for a symmetric positive definite matrix, given as its upper triangle
-    (CSR). PARDISO reads the arrays again in every phase, so the handle keeps them: the caller's own where
-    their dtype already fits (no copies), so the caller may drop its matrix."""
+    """Thin ctypes handle on MKL PARDISO for a symmetric matrix, positive definite or (`definite` False)
+    indefinite, given as its upper triangle (CSR). PARDISO reads the arrays again in every phase, so the
+    handle keeps them: the caller's own where their dtype already fits (no copies), so the caller may drop
+    its matrix."""
 
-    def __init__(self, upper: sp.csr_matrix, schur_size: int = 0, single_precision: bool = False):
+    def __init__(self, upper: sp.csr_matrix, schur_size: int = 0, single_precision: bool = False,
+                 definite: bool = True):
         if schur_size and single_precision:  # the Schur complement is returned in double, and condenses tiles
             raise ValueError("a Schur complement is computed in double precision only")
+        self.matrix_type = 2 if definite else -2  # real symmetric: positive definite, or indefinite
         self._call_fn, pt_type = _PARDISO
         self.pt = np.zeros(64, dtype=pt_type[1])
         self._pt_ctype = pt_type[0]
@@ -85,7 +88,8 @@ class _Pardiso:
         int_p, double_p = ctypes.POINTER(ctypes.c_int32), ctypes.POINTER(ctypes.c_double)
         one = ctypes.c_int32(1)
         self._call_fn(self.pt.ctypes.data_as(ctypes.POINTER(self._pt_ctype)), ctypes.byref(one),
-                      ctypes.byref(one), ctypes.byref(ctypes.c_int32(2)), ctypes.byref(ctypes.c_int32(phase)),
+                      ctypes.byref(one), ctypes.byref(ctypes.c_int32(self.matrix_type)),
+                      ctypes.byref(ctypes.c_int32(phase)),
                       ctypes.byref(ctypes.c_int32(self.n)), self.data.ctypes.data_as(double_p),
                       self.indptr.ctypes.data_as(int_p), self.indices.ctypes.data_as(int_p),
                       self.perm.ctypes.data_as(int_p), ctypes.byref(ctypes.c_int32(nrhs)),
@@ -122,12 +126,13 @@ class Factorisation:
             self.solve = spla.splu(matrix.tocsc()).solve
 
 
-def schur_complement(matrix: sp.csr_matrix, order: np.ndarray, size: int) -> np.ndarray:
+def schur_complement(matrix: sp.csr_matrix, order: np.ndarray, size: int, definite: bool = True) -> np.ndarray:
     """S = K_BB - K_BI K_II^-1 K_IB of K = matrix[order][:, order], B its last `size` rows/columns (dense,
-    size x size); rows of `matrix` not in `order` are dropped. Only K's upper triangle is kept while PARDISO
-    factorises (the peak memory of a near-incompressible tile: 0.25 GB less than holding K whole)."""
+    size x size); rows of `matrix` not in `order` are dropped. `definite`: K is positive definite, else
+    symmetric indefinite with K_II non-singular. Only K's upper triangle is kept while PARDISO factorises
+    (the peak memory of a near-incompressible tile: 0.25 GB less than holding K whole)."""
     if _PARDISO is not None:
-        return _Pardiso(sp.triu(matrix[order][:, order], format="csr"), schur_size=size).schur
+        return _Pardiso(sp.triu(matrix[order][:, order], format="csr"), schur_size=size, definite=definite).schur
     ordered = matrix[order][:, order].tocsr()
     n_interior = ordered.shape[0] - size
     k_ii = ordered[:n_interior, :n_interior].tocsc()

@@ -92,15 +92,22 @@ def _grow_patches(neighbours, labels, target):
     return patch
 
 
-def patch_volumetric_stiffness(points_m: np.ndarray, tets: np.ndarray, point_dofs: np.ndarray,
-                               lame_lambda_pa: np.ndarray, patch: np.ndarray) -> sp.csr_matrix:
-    """The lambda term's stiffness D^T diag(lambda_P / V_P) D of linear tetrahedra, where row P of D is
-    integral_P div N over the patch (`patch`, per element; lambda per element, one value within a patch)."""
+def patch_lame_lambda(points_m: np.ndarray, tets: np.ndarray, lame_lambda_pa: np.ndarray,
+                      patch: np.ndarray) -> np.ndarray:
+    """(patches,) each patch's lambda: its elements' (M,), volume-weighted (one value within a patch)."""
+    _, volume = barycentric_gradients(points_m, tets)
+    n_patches = int(patch.max()) + 1
+    return np.bincount(patch, lame_lambda_pa * volume, n_patches) / np.bincount(patch, volume, n_patches)
+
+
+def volume_constraint(points_m: np.ndarray, tets: np.ndarray, point_dofs: np.ndarray, patch: np.ndarray,
+                      patch_lambda_pa: np.ndarray) -> sp.csr_matrix:
+    """G (patches x DOFs) with the lambda term's stiffness G^T G = D^T diag(lambda_P / V_P) D of linear
+    tetrahedra: row P of D is integral_P div N over the patch (`patch`, per element), V_P its volume, and G
+    = diag(sqrt(lambda_P / V_P)) D. The scaling also makes G the constraint block of the mixed form
+    [[K_shear, G^T], [G, -I]], whose pressure unknowns each carry a unit diagonal."""
     gradients, volume = barycentric_gradients(points_m, tets)
     n_dofs, n_patches = int(point_dofs.max()) + 1, int(patch.max()) + 1
-    divergence = sp.csr_matrix(((volume[:, None, None] * gradients).ravel(),
-                                (np.repeat(patch, 12), point_dofs[tets[:, :4]].ravel())),
-                               shape=(n_patches, n_dofs))
-    patch_volume = np.bincount(patch, volume, n_patches)
-    patch_lambda = np.bincount(patch, lame_lambda_pa * volume, n_patches) / patch_volume
-    return (divergence.T @ sp.diags(patch_lambda / patch_volume) @ divergence).tocsr()
+    scale = np.sqrt(patch_lambda_pa / np.bincount(patch, volume, n_patches))
+    return sp.csr_matrix(((scale[patch][:, None, None] * volume[:, None, None] * gradients).ravel(),
+                          (np.repeat(patch, 12), point_dofs[tets[:, :4]].ravel())), shape=(n_patches, n_dofs))
