@@ -161,8 +161,8 @@ def _condense(mechanics: Mechanics, points: np.ndarray) -> np.ndarray:
     Where the stiffness takes the volume term over patches, K = K_shear + G^T G (`volume_constraint`), S is
     that of the mixed form [[K_shear, G^T], [G, -I]] with one pressure unknown a patch: eliminating the
     pressures gives K back, so S is the same to round-off, but the factor couples a patch's nodes through
-    its pressure instead of each with every other, and fills in less (9.2 against 11.8 s for a tile of 825
-    points on the default mesh, 2 cores)."""
+    its pressure instead of each with every other, and fills in less (10.6-11.2 against 12.5-13.0 s for a
+    tile of 825 points on the default mesh, 2 cores, run in turn)."""
     stiffness, tile_dofs = mechanics.stiffness, mechanics.point_dofs[points].ravel()
     interior = np.ones(stiffness.shape[0], dtype=bool)
     interior[mechanics.fixed_dofs] = False
