@@ -214,6 +214,19 @@ def test_the_field_is_recovered_in_the_precision_that_resolves_the_stiffness(coa
         assert np.linalg.norm(residual) <= fem.RECOVERY_RESIDUAL_TOLERANCE * np.linalg.norm(load[free])
 
 
+def test_a_field_that_no_solve_recovers_refuses_the_frame(coarse_phantom, monkeypatch):
+    """Where neither the recovery factor nor the double-precision one reaches the residual tolerance, the
+    contact solve is refused with the reason, never returned with that field."""
+    import types
+    scene, mechanics = coarse_phantom
+    useless = types.SimpleNamespace(solve=np.zeros_like, single_precision=True)
+    monkeypatch.setitem(mechanics._runtime, "recovery", useless)
+    monkeypatch.setitem(mechanics._runtime, "double", useless)
+    pose = tilted_pose_mm((0, 0, -2))
+    with pytest.raises(contact.ContactError, match="relative residual tolerance"):
+        contact.solve_contact(mechanics, scene.probe, pose, back_project(scene.probe, scene.box, pose), None)
+
+
 def test_precompute_is_cached_and_frames_are_deterministic(coarse_phantom, scene_path):
     scene, mechanics = coarse_phantom
     fem._MEMORY.clear()

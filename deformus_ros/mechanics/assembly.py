@@ -39,6 +39,10 @@ SUPPORTS = ("fixed", "roller")
 _MEMORY: dict[str, "Mechanics"] = {}
 
 
+class FieldRecoveryError(RuntimeError):
+    """A displacement field that no solve recovers to RECOVERY_RESIDUAL_TOLERANCE."""
+
+
 @dataclass(frozen=True, eq=False)
 class Mechanics:
     key: str
@@ -117,14 +121,20 @@ class Mechanics:
 
         Solved with the recovery factor, its residual computed in double: accepted at a relative residual
         below RECOVERY_RESIDUAL_TOLERANCE, else refined (each step one more solve of the residual), and
-        solved with the double-precision factor if MAX_RECOVERY_REFINEMENTS do not reach it (a load that
-        single precision resolves less well than the press that chose it)."""
+        solved the same way with the double-precision factor if MAX_RECOVERY_REFINEMENTS do not reach it (a
+        load that single precision resolves less well than the press that chose it). FieldRecoveryError
+        where double precision does not reach it either."""
         load = np.zeros(self.stiffness.shape[0])
         load[self.point_dofs[points].ravel()] = np.asarray(forces_n, dtype=float).ravel()
         rhs = load[self.free_dofs]
-        solution = _refined_solve(self.free_stiffness, self.recovery_factor(), rhs)
+        factor = self.recovery_factor()
+        solution = _refined_solve(self.free_stiffness, factor, rhs)
+        if solution is None and factor.single_precision:
+            solution = _refined_solve(self.free_stiffness, self.factorisation(), rhs)
         if solution is None:
-            solution = self.factorisation().solve(rhs)
+            raise FieldRecoveryError(f"the field recovery's double-precision solve misses its relative residual "
+                                     f"tolerance {RECOVERY_RESIDUAL_TOLERANCE:g}: the stiffness is singular to "
+                                     "working precision")
         u = np.zeros(self.stiffness.shape[0])
         u[self.free_dofs] = solution
         return u[self.point_dofs]

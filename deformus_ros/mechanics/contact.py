@@ -44,7 +44,7 @@ from scipy.linalg.lapack import dpotrf as _potrf, dpotrs as _potrs
 from ..backprojection import BackProjection, lower_surface, probe_surface_projection
 from ..pose import Pose
 from ..scene import Friction, Probe
-from .assembly import Mechanics
+from .assembly import FieldRecoveryError, Mechanics
 from .condensation import TILE_MARGIN_M, ContactTile, compliance_among, contact_tile, restricted_tile
 from .fields import deformation_gradient_det, deformation_under_contact
 from .friction import ContactHistory, history_after, history_for
@@ -361,7 +361,10 @@ def _solve_on_tile(mechanics: Mechanics, tile: ContactTile, indenter, rigid_disp
         timings["friction"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    field = mechanics.displacement_from_forces(followed.points, state.forces)
+    try:
+        field = mechanics.displacement_from_forces(followed.points, state.forces)
+    except FieldRecoveryError as failure:  # a frame refused with the reason, like any unsound contact
+        raise ContactError(str(failure)) from None
     # The tile's points exactly, from its double-precision compliance: the checks below hold contact nodes to
     # 0.1 um, below the single-precision recovery's error elsewhere (see assembly.RECOVERY_RESIDUAL_TOLERANCE).
     loaded = (3 * np.flatnonzero(near)[:, None] + np.arange(3)).ravel()
