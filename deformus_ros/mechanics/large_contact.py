@@ -66,6 +66,10 @@ INTERMEDIATE_RESIDUAL_TOLERANCE, INTERMEDIATE_PENETRATION_M = 1e-4, 1e-5
 # Each tangent solve is as accurate as the Newton iterate is close (Eisenstat-Walker): loose far from the
 # solution, tight near it, so Newton keeps its rate without paying for precision it throws away.
 KRYLOV_TOLERANCE_RANGE = (1e-6, 0.1)
+# ... and no tighter than it takes to bring the residual this far under the minimisation's own tolerance:
+# near the solution Newton's rate would otherwise buy digits that the next multiplier update discards (the
+# last step of a minimisation solved the tangent to 1e-6 where 1e-2 reached the tolerance).
+KRYLOV_TARGET_MARGIN = 0.1
 MAX_KRYLOV_ITERATIONS = 200
 MIN_STEP_FRACTION = 2.0 ** -10
 # The fractions of a Newton step at which the line search's model is evaluated: fine near the start (where a
@@ -87,7 +91,8 @@ STAGE = "contact_neo_hookean"
 
 @dataclass(frozen=True, eq=False)
 class _State:
-    """One Newton iterate and what is evaluated there (gradient None: an element is inverted)."""
+    """One Newton iterate and what is evaluated there (gradient None: an element is inverted; tangent None
+    until a Newton step from it needs it)."""
     u: np.ndarray
     force: np.ndarray
     tangent: object
@@ -283,6 +288,7 @@ class _TileSolver:
         # Below this residual a state counts as unloaded: the force that moves a node by a micrometre.
         self.force_floor_n = stiffness_scale_n_m * 1e-6
         self.iterations = 0  # Newton iterations spent, in failed load steps too
+        self._evaluated = None  # the tissue's last evaluation, (u, force, tangent or None, energy, min J)
 
     def on_points(self, node_values: np.ndarray) -> np.ndarray:
         """Per-tile-point values (B,) as per-contact-point ones (Q,): the points' own, 0 between them."""
@@ -305,7 +311,7 @@ class _TileSolver:
         """The next load step's start extrapolated from the last step's change (a secant predictor), or the
         last equilibrium itself where the extrapolation would invert an element."""
         guess = u + u_increment
-        _, _, energy, min_j = self.model.evaluate(guess, tangent=False)
+        _, _, energy, min_j = self._tissue(guess, tangent=False)
         if not (min_j > 0 and np.isfinite(energy)):
             return u, pressure_n
         return guess, np.maximum(pressure_n + pressure_increment, 0.0)
@@ -368,10 +374,20 @@ class _TileSolver:
                            f"multiplier updates (gap up to {np.abs(gap[pressure_n > 0]).max(initial=0) * 1e3:.2g} "
                            "mm at a loaded node)")
 
+    def _tissue(self, u, tangent: bool):
+        """The model's evaluation at `u` (internal force, tangent or None, strain energy, min J), the last
+        one reused where `u` is the same array: a minimisation starts where the last multiplier update's
+        ended, and a trial point's tangent is needed only if it is not yet the answer. An evaluation with
+        the tangent has the same force, energy and min J to the bit as one without."""
+        last = self._evaluated
+        if last is None or last[0] is not u or (tangent and last[2] is None):
+            last = self._evaluated = (u, *self.model.evaluate(u, tangent=tangent))
+        return last[1:]
+
     def _state(self, indenter, u, multiplier, tangent: bool):
         """Everything Newton needs at `u` for the multipliers: internal force, tangent (or None), the
         augmented energy, its gradient over the free DOFs, and each tile node's contact force and normal."""
-        force, matrix, energy, min_j = self.model.evaluate(u, tangent=tangent)
+        force, matrix, energy, min_j = self._tissue(u, tangent)
         gap, normal = self._gaps(indenter, self._contact_positions(u))
         pressure_n = np.maximum(multiplier - self.penalty_n_m * gap, 0.0)
         if not (min_j > 0 and np.isfinite(energy)):
@@ -384,7 +400,7 @@ class _TileSolver:
 
     def _minimise(self, indenter, u, multiplier, residual_tolerance) -> np.ndarray:
         """Newton's method with a backtracking line search on the augmented energy for fixed multipliers."""
-        state = self._state(indenter, u, multiplier, tangent=True)
+        state = self._state(indenter, u, multiplier, tangent=False)
         if state.gradient is None:
             raise ContactError(f"neo-Hookean contact: the start of a load step has an inverted element (min J "
                                f"{state.min_j:.3g})")
@@ -396,7 +412,10 @@ class _TileSolver:
             if iteration == MAX_NEWTON_ITERATIONS:
                 break
             self.iterations += 1
-            step, precondition = self._newton_step(indenter, state, residual / max(total, self.force_floor_n))
+            if state.tangent is None:
+                state = self._state(indenter, state.u, multiplier, tangent=True)
+            step, precondition = self._newton_step(indenter, state, residual / max(total, self.force_floor_n),
+                                                   residual_tolerance)
             accepted = self._line_search(indenter, state, step, multiplier)
             if accepted is None:  # the truncated Newton step misled: the preconditioned gradient descends
                 accepted = self._line_search(indenter, state, -precondition(state.gradient), multiplier)
@@ -410,10 +429,11 @@ class _TileSolver:
         raise ContactError(f"neo-Hookean contact did not converge in {MAX_NEWTON_ITERATIONS} Newton iterations "
                            f"(residual {residual / max(total, self.force_floor_n):.2g} of the contact force)")
 
-    def _newton_step(self, indenter, state, relative_residual: float):
+    def _newton_step(self, indenter, state, relative_residual: float, residual_tolerance: float):
         """The Newton step of the augmented energy by truncated conjugate gradients: a descent direction
-        even where the tangent is not positive definite (the probe's curvature term can make it so). Returned
-        with the preconditioner."""
+        even where the tangent is not positive definite (the probe's curvature term can make it so), solved
+        as far as the minimisation to `residual_tolerance` needs (KRYLOV_TARGET_MARGIN). Returned with the
+        preconditioner."""
         loaded = state.pressure_n > 0
         normal, weights = state.normal[loaded], self.contact_points[loaded]
         curvature = _curvature_stiffness(indenter, self._contact_positions(state.u)[loaded],
@@ -426,7 +446,8 @@ class _TileSolver:
             out[dofs] += weights_t @ np.einsum("iab,ib->ia", point_stiffness, weights @ vector[dofs])
             return np.where(self.free, out, 0.0)
 
-        tolerance = float(np.clip(relative_residual, *KRYLOV_TOLERANCE_RANGE))
+        enough = KRYLOV_TARGET_MARGIN * residual_tolerance / relative_residual
+        tolerance = float(np.clip(max(relative_residual, enough), *KRYLOV_TOLERANCE_RANGE))
         precondition = self._preconditioner(normal, loaded)
         return _truncated_cg(hessian, -state.gradient, precondition, tolerance), precondition
 
@@ -463,7 +484,7 @@ class _TileSolver:
                 if change <= 1e-4 * fraction * slope or (
                         abs(change) <= 1e-12 * abs(state.energy)
                         and np.linalg.norm(trial.gradient) < np.linalg.norm(state.gradient)):
-                    return self._state(indenter, trial.u, multiplier, tangent=True)
+                    return trial
             fraction /= 2
         return None
 
@@ -503,7 +524,7 @@ class _TileSolver:
         """The converged state as a ContactResult: each tile point's force, the contact points' forces p n
         it carries (S^T p n), checked against the support's reaction."""
         mechanics, tile = self.mechanics, self.tile
-        force, _, _, _ = self.model.evaluate(u, tangent=False)
+        force, _, _, _ = self._tissue(u, tangent=False)
         x = tile.points_m + u[self.tile_dofs]
         _, normal = indenter.closest(x)
         point_gap, point_normal = self._gaps(indenter, self._contact_positions(u))
