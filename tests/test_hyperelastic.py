@@ -187,6 +187,28 @@ def test_a_tangent_is_assembled_only_where_a_newton_step_starts(coarse, monkeypa
     assert sum(tangents) == result.iterations
 
 
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_contact_points_that_all_press_read_as_pressure_at_every_node(order):
+    """One skin facet at the edge of the contact: its corners touch the probe unloaded, its centroid (and for
+    P2 its edges' midpoints) press with 1 N along -z. The consistent nodal forces pull at a quadratic facet's
+    corners (they weigh -1/9 at the centroid); the pressure reading shares each point's force by its weights'
+    magnitudes, so it pushes at every node and keeps the total. A linear facet's forces read as they are."""
+    import scipy.sparse as sp
+    n_nodes = 3 if order == 1 else 6
+    centroid = np.full(3, 1 / 3) if order == 1 else np.r_[np.full(3, -1 / 9), np.full(3, 4 / 9)]
+    weights = sp.csr_matrix(np.vstack([np.eye(n_nodes), centroid[None]]))
+    forces = np.tile([0.0, 0.0, -1.0], (n_nodes + 1, 1))
+    forces[:3] = 0.0  # the corners
+    consistent = weights.T @ forces
+    read = large_contact._pressure_forces(weights, forces)
+    assert np.allclose(read.sum(axis=0), forces.sum(axis=0), rtol=1e-14)
+    assert np.all(read[:, 2] < 0)  # every node pushed into the tissue
+    if order == 2:
+        assert np.any(consistent[:3, 2] > 0)  # what the reading mends: a corner pulled out
+    else:
+        assert np.array_equal(read, consistent)
+
 def _every_check_holds(result, mechanics, scene, pose):
     """The hard-case checks (load balance and convergence are enforced inside the solver), and the skin
     between the nodes out of the probe too: every skin facet's centroid, found here from the mesh's own

@@ -255,6 +255,17 @@ def _curvature_stiffness(indenter: ProbeIndenter, points_m: np.ndarray, force_n:
     return force_n[:, None, None] * np.einsum("ia,nab,jb->nij", rotation, hessian, rotation)
 
 
+def _pressure_forces(contact_points: sp.csr_matrix, point_forces_n: np.ndarray) -> np.ndarray:
+    """The contact points' forces (Q x 3) on the tile's points (B x 3) as a pressure reads them: each point's
+    force shared among its nodes by the magnitudes of its weights. A quadratic facet weighs its corners -1/9
+    at its centroid, so the consistent nodal forces S^T f of points that all press can pull at a corner node
+    (measured: -9.6 kPa at the coarse P2 mesh's 2 mm frame, with every contact point pressing); a linear
+    facet's weights are positive and sum to 1, so there this is S^T f itself."""
+    share = abs(contact_points)
+    share = sp.diags(1.0 / np.asarray(share.sum(axis=1)).ravel()) @ share
+    return share.T @ point_forces_n
+
+
 def _pose_path(start: Pose, end: Pose, probe: Probe):
     """Poses from `start` (excluded) to `end` (included), no two further apart than LOAD_STEP_M at any point
     of the probe face; each with whether it is the last."""
@@ -540,7 +551,8 @@ class _TileSolver:
                                f"force (tolerance {LOAD_BALANCE_TOLERANCE:g})")
         field = u[mechanics.point_dofs]
         area = tile.nodal_area_m2
-        pressure = np.einsum("ij,ij->i", forces, normal) / area
+        pressed = _pressure_forces(self.contact_points, pressure_n[:, None] * point_normal)
+        pressure = np.einsum("ij,ij->i", pressed, normal) / area
         det_f = deformation_gradient_det(mechanics, field)
         clock = time.perf_counter()
         strain, averaged_det_f = deformation_under_contact(mechanics, field, tile.points_m[active])
