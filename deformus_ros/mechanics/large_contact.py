@@ -539,7 +539,8 @@ class _TileSolver:
         x = tile.points_m + u[self.tile_dofs]
         _, normal = indenter.closest(x)
         point_gap, point_normal = self._gaps(indenter, self._contact_positions(u))
-        forces = self.contact_points.T @ (pressure_n[:, None] * point_normal)
+        point_forces = pressure_n[:, None] * point_normal
+        forces = self.contact_points.T @ point_forces
         active = np.linalg.norm(forces, axis=1) > 0
         total = forces.sum(axis=0)
         support = np.zeros(self.model.n_dofs)
@@ -551,7 +552,7 @@ class _TileSolver:
                                f"force (tolerance {LOAD_BALANCE_TOLERANCE:g})")
         field = u[mechanics.point_dofs]
         area = tile.nodal_area_m2
-        pressed = _pressure_forces(self.contact_points, pressure_n[:, None] * point_normal)
+        pressed = _pressure_forces(self.contact_points, point_forces)
         pressure = np.einsum("ij,ij->i", pressed, normal) / area
         det_f = deformation_gradient_det(mechanics, field)
         clock = time.perf_counter()
