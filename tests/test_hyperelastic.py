@@ -275,20 +275,11 @@ def test_a_1000_times_stiffer_vessel_wall_is_pressed_to_8_mm(scene_path):
 
 
 def test_a_load_step_newton_cannot_finish_is_halved(scene_path, monkeypatch):
-    """A load step whose equilibrium is not found is solved as two halves, and the frame passes every check;
-    allowed no cut, the same frame is refused. With volume patches (a mesh that does not lock) the skin folds
-    round the fillet between 7 and 8 mm, the press's hardest step, where Newton failed until the penalty was
-    scaled by a tile point's own stiffness; it now converges there, so its first try is made to fail."""
+    """With volume patches (a mesh that does not lock) the skin folds round the fillet between 7 and 8 mm,
+    where Newton does not converge from the 7 mm equilibrium in its 40 iterations: that step is halved and
+    the frame passes every check; allowed no cut, the same frame is refused."""
     scene = load_scene(scene_path, ["mesh.level=coarse", "mesh.elements_per_volume_patch=4"])
     mechanics = fem.precompute(scene)
-    real_equilibrium = large_contact._TileSolver.equilibrium
-    depths_mm = []
-
-    def first_try_at_8_mm_fails(solver, indenter, u, pressure_n, final):
-        depths_mm.append(round(-indenter.pose.position_m[2] * 1e3, 6))
-        if depths_mm[-1] == 8.0 and depths_mm.count(8.0) == 1:
-            raise contact.ContactError("neo-Hookean contact did not converge (made to fail)")
-        return real_equilibrium(solver, indenter, u, pressure_n, final)
 
     def press(depth_mm, start):
         pose = tilted_pose_mm([0, 0, -depth_mm], 0.0)
@@ -296,14 +287,11 @@ def test_a_load_step_newton_cannot_finish_is_halved(scene_path, monkeypatch):
                                                  start)
 
     _, at_4_mm = press(4.0, None)
-    monkeypatch.setattr(large_contact._TileSolver, "equilibrium", first_try_at_8_mm_fails)
     with monkeypatch.context() as patched:
         patched.setattr(large_contact, "MAX_LOAD_STEP_CUTS", 0)
-        with pytest.raises(contact.ContactError, match="made to fail"):
+        with pytest.raises(contact.ContactError, match="did not converge in 40 Newton iterations"):
             press(8.0, at_4_mm)
-    depths_mm.clear()
     result, _ = press(8.0, at_4_mm)
-    assert depths_mm == [5.0, 6.0, 7.0, 8.0, 7.5, 8.0]
     _every_check_holds(result, mechanics, scene, tilted_pose_mm([0, 0, -8.0], 0.0))
 
 

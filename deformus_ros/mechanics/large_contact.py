@@ -76,11 +76,11 @@ MIN_STEP_FRACTION = 2.0 ** -10
 # node touching the probe can stop a step short) and along the whole step.
 MODEL_FRACTIONS = np.unique(np.concatenate([np.geomspace(MIN_STEP_FRACTION, 1.0, 41),
                                             np.linspace(0.025, 1.0, 40)]))
-# The augmented Lagrangian's first penalty per contact point, in units of a tile point's mean stiffness (1 /
-# its condensed compliance): each multiplier update shrinks a loaded point's gap about this many times.
+# The augmented Lagrangian's first penalty per node, in units of the tile's mean stiffness diagonal: each
+# multiplier update shrinks a loaded node's gap about this many times where the tissue is as stiff as there.
 PENALTY_FACTOR = 10.0
 # A multiplier update that leaves the largest gap above this fraction of the last one raises the penalty by
-# PENALTY_FACTOR (to at most PENALTY_FACTOR^4 x a tile point's stiffness).
+# PENALTY_FACTOR (to at most PENALTY_FACTOR^4 x the stiffness diagonal).
 PENALTY_GROWTH_TRIGGER = 0.25
 MAX_MULTIPLIER_UPDATES = 30
 # Deeper than this fraction of the phantom's depth the probe's fillet would press a third of the block
@@ -293,14 +293,7 @@ class _TileSolver:
         self.tile_dofs = mechanics.point_dofs[tile.points]  # (B, 3)
         self.contact_points, self.chord_allowance_m = skin_contact_points(mechanics, tile, fillet_radius_m)
         self.factor = mechanics.recovery_factor()
-        # A tile point's own stiffness: the force that moves it a unit distance, all else free (1 / its
-        # compliance). The stiffness diagonal is no measure of it where tissue is nearly incompressible: its
-        # lambda term resists each node's motion by the volume change of the node's own elements, which a
-        # point load does not cause (the tissue round it flows). On the coarse quadratic mesh the diagonal is
-        # 3.6 x a tile point's stiffness at nu 0.45 and 88 x at nu 0.499, where a penalty scaled by it shrank
-        # the gaps about 1400 x a multiplier update and Newton took 71 iterations to 2 mm (38 with this one)
-        # and was refused at 4 mm.
-        stiffness_scale_n_m = float((1.0 / np.diagonal(tile.compliance)).mean())
+        stiffness_scale_n_m = float(mechanics.stiffness.diagonal()[self.tile_dofs].mean())
         self.penalty_n_m = PENALTY_FACTOR * stiffness_scale_n_m
         self.max_penalty_n_m = PENALTY_FACTOR ** 4 * stiffness_scale_n_m
         # Below this residual a state counts as unloaded: the force that moves a node by a micrometre.
