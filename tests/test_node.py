@@ -235,13 +235,16 @@ def test_realtime_answers_while_computing_and_drops_all_but_newest(ros):
     wait_for(lambda: node._scheduler.snapshot()["mechanics_busy_s"] is not None, what="the first frame to start")
     for i in range(1000):  # a burst well within one second
         ros.send(2 + i)
-    # the executor thread keeps taking poses while the mechanics thread is stuck in deform()
-    wait_for(lambda: ros.status()["poses_received"] == "1001", what="all poses received during the frame")
+    # the executor thread keeps taking poses while the mechanics thread is stuck in deform(); a pose is
+    # counted as received before it is checked and handed over, so wait for the hand-over of the last
+    wait_for(lambda: node._scheduler.snapshot()["counts"]["accepted"] == 1001,
+             what="all poses handed over during the frame")
     gate.set()
     wait_for(lambda: len(ros.images) == 2, what="the frame in flight and the newest pose")
     assert node.wait_idle(5)
     status = ros.status()
     assert [stamp_to_ns(i.header.stamp) for i in ros.images] == [1, 1001]
+    assert status["poses_received"] == "1001"
     assert status["poses_dropped"] == "999" and status["frames_published"] == "2"
     assert float(status["drop_rate_total"]) == pytest.approx(999 / 1001, abs=1e-4)
     # drops are what realtime mode is for: OK, and shown as a rate
