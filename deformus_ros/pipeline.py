@@ -188,9 +188,9 @@ class Simulator:
             self.mechanics()
             seconds["fem_precompute"] = time.perf_counter() - start
             if self.scene.mechanics.model == "neo_hookean":  # its model, not frame 1's
-                from .mechanics.hyperelastic import model_for
+                from .mechanics.large_contact import prepare_large_contact
                 start = time.perf_counter()
-                model_for(self._mechanics, self.scene)
+                prepare_large_contact(self._mechanics, self.scene)
                 seconds["neo_hookean_precompute"] = time.perf_counter() - start
         return seconds
 

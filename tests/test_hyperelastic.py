@@ -229,6 +229,28 @@ def _every_check_holds(result, mechanics, scene, pose):
     assert result.max_facet_penetration_m == pytest.approx(max(0.0, (-distance - unavoidable).max()), abs=1e-12)
 
 
+@pytest.mark.parametrize("elements_per_patch", [1, 4])
+def test_the_penalty_is_scaled_by_the_stiffness_with_its_volumetric_modulus_capped(scene_path, elements_per_patch):
+    """Above nu 0.45 the penalty's stiffness diagonal is that of the same tissue at nu 0.45 with the same shear
+    modulus (an independent assembly of that scene); at or below it, the stiffness's own diagonal."""
+    common = ["mesh.level=coarse", "mesh.element_order=1", f"mesh.elements_per_volume_patch={elements_per_patch}"]
+    plain = load_scene(scene_path, common)
+    mechanics = fem.precompute(plain)
+    assert np.array_equal(large_contact._penalty_stiffness_diagonal(mechanics, plain), mechanics.stiffness.diagonal())
+    nu = 0.47
+    stiff = load_scene(scene_path, common + [f"materials.soft_tissue.poisson_ratio={nu}",
+                                             f"materials.vessel_wall.poisson_ratio={nu}"])
+    capped = load_scene(scene_path, common + [
+        f"materials.soft_tissue.youngs_modulus_kPa={20 * 1.45 / (1 + nu)}",
+        f"materials.vessel_wall.youngs_modulus_kPa={100 * 1.45 / (1 + nu)}"])
+    stiff_mechanics, capped_mechanics = fem.precompute(stiff), fem.precompute(capped)
+    assert np.array_equal(stiff_mechanics.points_m, capped_mechanics.points_m)
+    diagonal = large_contact._penalty_stiffness_diagonal(stiff_mechanics, stiff)
+    expected = capped_mechanics.stiffness.diagonal()
+    assert np.abs(diagonal - expected).max() <= 1e-10 * expected.max()
+    assert (stiff_mechanics.stiffness.diagonal() > 1.1 * diagonal).mean() > 0.5  # the cap changes it
+
+
 def test_the_papers_sequence_runs_to_its_5_mm_frame(coarse):
     """Sec. 3.2: 30 deg tilt, 1 mm deeper each frame; the linear model refuses the last frame (det F < 0).
     Each frame starts from the previous one's equilibrium, as in the node."""

@@ -139,13 +139,21 @@ def _in_space_order(patch: np.ndarray, centroids_m: np.ndarray) -> np.ndarray:
 def model_for(mechanics, scene) -> NeoHookean:
     """The scene's neo-Hookean model on the mechanics' mesh, built once per process and mechanics."""
     if "neo_hookean" not in mechanics._runtime:
-        labels = mechanics.mesh.labels
-        young = np.array([m.youngs_modulus_pa for m in scene.materials])[labels]
-        poisson = np.array([m.poisson_ratio for m in scene.materials])[labels]
-        mechanics._runtime["neo_hookean"] = neo_hookean(
-            mechanics.points_m, mechanics.element_points, mechanics.point_dofs, mechanics.order, young, poisson,
-            mechanics.element_patch if mechanics.order == 1 else None)
+        mechanics._runtime["neo_hookean"] = model_with_moduli(mechanics, *element_moduli(mechanics, scene))
     return mechanics._runtime["neo_hookean"]
+
+
+def element_moduli(mechanics, scene) -> tuple[np.ndarray, np.ndarray]:
+    """Each element's Young's modulus (Pa) and Poisson ratio, from its material."""
+    labels = mechanics.mesh.labels
+    return (np.array([m.youngs_modulus_pa for m in scene.materials])[labels],
+            np.array([m.poisson_ratio for m in scene.materials])[labels])
+
+
+def model_with_moduli(mechanics, young_pa: np.ndarray, poisson: np.ndarray) -> NeoHookean:
+    """A neo-Hookean model on the mechanics' mesh and volume patches with the given per-element moduli."""
+    return neo_hookean(mechanics.points_m, mechanics.element_points, mechanics.point_dofs, mechanics.order,
+                       young_pa, poisson, mechanics.element_patch if mechanics.order == 1 else None)
 
 
 @numba.njit(cache=True)

@@ -50,7 +50,7 @@ from .condensation import TILE_MARGIN_M, contact_tile
 from .contact import (MAX_TILE_ATTEMPTS, PENETRATION_TOLERANCE_M, ContactError, ContactResult,
                       ProbeIndenter, reachable_region, solve_contact)
 from .fields import deformation_gradient_det, deformation_under_contact
-from .hyperelastic import NeoHookean, model_for
+from .hyperelastic import NeoHookean, element_moduli, model_for, model_with_moduli
 from .skin_points import skin_contact_points
 
 # The probe moves at most this far between two equilibria (first contact -> pose, or frame -> frame).
@@ -82,6 +82,10 @@ PENALTY_FACTOR = 10.0
 # A multiplier update that leaves the largest gap above this fraction of the last one raises the penalty by
 # PENALTY_FACTOR (to at most PENALTY_FACTOR^4 x the stiffness diagonal).
 PENALTY_GROWTH_TRIGGER = 0.25
+# The stiffness diagonal that scales the penalty has its volumetric modulus at most its value at this Poisson
+# ratio (the same shear modulus): where tissue is stiffer in volume the diagonal is no measure of what the
+# skin feels (`_penalty_stiffness_diagonal`).
+PENALTY_POISSON_CAP = 0.45
 MAX_MULTIPLIER_UPDATES = 30
 # Deeper than this fraction of the phantom's depth the probe's fillet would press a third of the block
 # flat: refused rather than attempted.
@@ -143,7 +147,8 @@ def solve_large_contact(mechanics: Mechanics, scene: Scene, pose: Pose, back_pro
         if prepared:
             timings["contact_prepare"] = timings.get("contact_prepare", 0.0) + time.perf_counter() - clock
         clock = time.perf_counter()
-        solver = _TileSolver(mechanics, model, tile, scene.probe.fillet_radius_m)
+        solver = _TileSolver(mechanics, model, tile, scene.probe.fillet_radius_m,
+                             _penalty_stiffness_diagonal(mechanics, scene))
         if start.tile_index == tile.index:
             pressure = start.contact_point_force_n.copy()
         else:
@@ -203,6 +208,36 @@ def _linear_increment(mechanics: Mechanics, scene: Scene, tile, from_pose: Pose,
             force[linear.tile.points] = np.linalg.norm(linear.nodal_forces_n, axis=1)
         states.append((displacement, force[tile.points]))
     return (states[1][0] - states[0][0], states[1][1] - states[0][1]), prepared
+
+
+def prepare_large_contact(mechanics: Mechanics, scene: Scene) -> None:
+    """Build what every neo-Hookean frame uses -- the model, the penalty's stiffness diagonal -- once, ahead
+    of the first frame."""
+    model_for(mechanics, scene)
+    _penalty_stiffness_diagonal(mechanics, scene)
+
+
+def _penalty_stiffness_diagonal(mechanics: Mechanics, scene: Scene) -> np.ndarray:
+    """The linear stiffness's diagonal (n_dofs,) with each element's volumetric modulus at most its value at
+    PENALTY_POISSON_CAP, built once per process and mechanics. A node's diagonal is its stiffness with every
+    other node held, so that its own elements change volume: near incompressibility that is the lambda term,
+    which a point pressed into the skin does not feel (the tissue round it flows). On the coarse quadratic
+    mesh's contact tile at nu 0.499 the diagonal is 150 x the points' own stiffness (the mean of 1 / their
+    condensed compliance), where a penalty scaled by it was refused at 4 mm; capped, 3.9 x, near its 3.6 x at
+    nu 0.45. Tissue up to the cap -- every shipped scene -- keeps the stiffness's own diagonal."""
+    if "penalty_diagonal" not in mechanics._runtime:
+        young, poisson = element_moduli(mechanics, scene)
+        if poisson.max() <= PENALTY_POISSON_CAP:
+            diagonal = mechanics.stiffness.diagonal()
+        else:
+            capped = poisson > PENALTY_POISSON_CAP
+            shear_pa = young / (2 * (1 + poisson))
+            young = np.where(capped, 2 * shear_pa * (1 + PENALTY_POISSON_CAP), young)
+            poisson = np.minimum(poisson, PENALTY_POISSON_CAP)
+            capped_model = model_with_moduli(mechanics, young, poisson)
+            diagonal = capped_model.evaluate(np.zeros(capped_model.n_dofs))[1].diagonal()
+        mechanics._runtime["penalty_diagonal"] = diagonal
+    return mechanics._runtime["penalty_diagonal"]
 
 
 def _truncated_cg(hessian, rhs: np.ndarray, precondition, tolerance: float) -> np.ndarray:
@@ -286,14 +321,15 @@ def _pose_between(start: Pose, end: Pose, t: float) -> Pose:
 class _TileSolver:
     """Newton iterations for one mechanics, neo-Hookean model and contact tile."""
 
-    def __init__(self, mechanics: Mechanics, model: NeoHookean, tile, fillet_radius_m: float):
+    def __init__(self, mechanics: Mechanics, model: NeoHookean, tile, fillet_radius_m: float,
+                 stiffness_diagonal: np.ndarray):
         self.mechanics, self.model, self.tile = mechanics, model, tile
         self.free = np.zeros(model.n_dofs, dtype=bool)
         self.free[mechanics.free_dofs] = True
         self.tile_dofs = mechanics.point_dofs[tile.points]  # (B, 3)
         self.contact_points, self.chord_allowance_m = skin_contact_points(mechanics, tile, fillet_radius_m)
         self.factor = mechanics.recovery_factor()
-        stiffness_scale_n_m = float(mechanics.stiffness.diagonal()[self.tile_dofs].mean())
+        stiffness_scale_n_m = float(stiffness_diagonal[self.tile_dofs].mean())
         self.penalty_n_m = PENALTY_FACTOR * stiffness_scale_n_m
         self.max_penalty_n_m = PENALTY_FACTOR ** 4 * stiffness_scale_n_m
         # Below this residual a state counts as unloaded: the force that moves a node by a micrometre.
