@@ -64,6 +64,11 @@ class _Pardiso:
         self.iparm[34] = 1  # zero-based indices
         self.dtype = np.float32 if single_precision else np.float64
         self.iparm[27] = int(single_precision)  # factor, right-hand side and solution in single precision
+        # Two-level factorisation: its solves run on both threads where the classic one's are sequential,
+        # which halves a field recovery on 2 cores (71.5 -> 33.8 ms, the default mesh in single precision);
+        # a contact tile's condensation is 13 % faster with it too (14.3 -> 12.4 s). As reproducible run to
+        # run (CNR, iparm[33]).
+        self.iparm[23] = 1
         upper.sort_indices()
         self.n = upper.shape[0]
         self.indptr = upper.indptr.astype(np.int32, copy=False)
@@ -73,9 +78,6 @@ class _Pardiso:
         self.schur = None
         if schur_size:
             self.iparm[35] = 1  # Schur complement of the last `schur_size` rows, returned dense
-            # Two-level factorisation: 13 % faster for a contact tile's condensation on 2 threads (14.3 ->
-            # 12.4 s on the default mesh), and as reproducible run to run.
-            self.iparm[23] = 1
             self.perm[self.n - schur_size:] = 1
             out = np.zeros(schur_size * schur_size)
             self._call(12, np.zeros(self.n), out)
