@@ -12,13 +12,17 @@ import ctypes
 import os
 
 # Frames must be bit-identical run to run. MKL (PARDISO) otherwise picks its thread count and code path
-# at run time, by load and CPU, and reorders its sums; fix both before pypardiso loads MKL. Two threads
-# halve a tile's Schur complement (10.3 -> 5.9 s on the default mesh, 2 cores); PARDISO runs them in its
-# conditional-numerical-reproducibility mode (iparm[33]), whose results depend on the thread count only.
-os.environ.setdefault("MKL_NUM_THREADS", "2")
+# at run time, by load and CPU, and reorders its sums; fix both before pypardiso loads MKL. PARDISO runs in
+# its conditional-numerical-reproducibility mode (iparm[33]), whose results still depend on how many threads
+# it runs on: its two-level factorisation splits the work by thread (a solve on 1 thread and on 2 differ in
+# the last bits). So PARDISO always runs on PARDISO_THREADS, whatever MKL_NUM_THREADS gives the rest of MKL
+# (a dataset worker's one CPU): the same frames on any worker layout. Two threads halve a tile's Schur
+# complement (10.3 -> 5.9 s on the default mesh, 2 cores) and a field recovery's solve.
+PARDISO_THREADS = 2
+os.environ.setdefault("MKL_NUM_THREADS", str(PARDISO_THREADS))
 os.environ.setdefault("MKL_DYNAMIC", "FALSE")
 os.environ.setdefault("MKL_CBWR", "COMPATIBLE")
-_MKL_THREADS = int(os.environ["MKL_NUM_THREADS"])
+_MKL_DOMAIN_PARDISO = 4  # mkl.h's MKL_DOMAIN_PARDISO
 
 import numpy as np  # noqa: E402
 import scipy.linalg  # noqa: E402
@@ -30,6 +34,7 @@ def _pardiso_library():
     try:
         import pypardiso
         solver = pypardiso.PyPardisoSolver(mtype=2)
+        solver.libmkl.MKL_Domain_Set_Num_Threads(ctypes.c_int(PARDISO_THREADS), ctypes.c_int(_MKL_DOMAIN_PARDISO))
         return solver._mkl_pardiso, solver._pt_type
     except Exception:  # pypardiso missing or MKL not loadable: SciPy fallback
         return None
@@ -60,14 +65,14 @@ class _Pardiso:
         self.iparm[0] = 1  # the values below replace the defaults
         self.iparm[1] = 2  # METIS nested dissection (serial: the same ordering every run)
         self.iparm[9] = 8  # pivot perturbation 1e-8
-        self.iparm[33] = _MKL_THREADS  # reproducible (CNR) with this many threads
+        self.iparm[33] = PARDISO_THREADS  # reproducible (CNR) with this many threads
         self.iparm[34] = 1  # zero-based indices
         self.dtype = np.float32 if single_precision else np.float64
         self.iparm[27] = int(single_precision)  # factor, right-hand side and solution in single precision
         # Two-level factorisation: its solves run on both threads where the classic one's are sequential,
-        # which halves a field recovery on 2 cores (71.5 -> 33.8 ms, the default mesh in single precision);
-        # a contact tile's condensation is 13 % faster with it too (14.3 -> 12.4 s). As reproducible run to
-        # run (CNR, iparm[33]).
+        # which halves a field recovery's solve on 2 cores (71.5 -> 33.8 ms, the default mesh in single
+        # precision); a contact tile's condensation is 13 % faster with it too (14.3 -> 12.4 s). As
+        # reproducible run to run (CNR, iparm[33]) on PARDISO_THREADS.
         self.iparm[23] = 1
         upper.sort_indices()
         self.n = upper.shape[0]
