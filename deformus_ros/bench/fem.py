@@ -178,13 +178,19 @@ def mesh_level_rows(quick: bool):
 
 # The cost-scaling section's mesh axis: the P1 levels, coarsest first (a quick run leaves out the fine one).
 SCALING_LEVELS = ("coarse", "default", "fine")
+# The 1 and 2 mm frames are simulated this many times over (each pass continuing the sequence), so that the
+# median is not one frame's: a coarse preview frame is about 20 ms, and in a test run on a machine with 20 %
+# of its CPU stolen by the hypervisor the median of two came out at 77 ms (its mechanics 73 % of it), level
+# with the default mesh's.
+SCALING_PASSES = 3
 
 
 def mesh_size_scaling_rows(quick: bool):
     """How each preset's whole deforming frame grows with the mesh: the paper's sec. 3.2 frames of 1 and 2 mm
-    (30 deg tilt, friction on) at each P1 mesh level, 7 plane waves and about 4000 scatterers in a 1 mm slab (the
-    imaging axes' base), with the fitted log-log exponent of seconds against DOFs. Compilation, precompute
-    and each level's first tile are warmed before timing (`warm_frames`)."""
+    (30 deg tilt, friction on; SCALING_PASSES times over) at each P1 mesh level, 7 plane waves and about 4000
+    scatterers in a 1 mm slab (the imaging axes' base), with the fitted log-log exponent of the median seconds
+    against DOFs. Compilation, precompute and each level's first tile are warmed before timing
+    (`warm_frames`)."""
     from deformus_ros.bench.effects import warm_frames
     from deformus_ros.bench.imaging import fitted_exponent
     from deformus_ros.mechanics import assembly
@@ -199,7 +205,7 @@ def mesh_size_scaling_rows(quick: bool):
             scene = load_scene(default_scene_path(), [f"mesh.level={level}", "acquisition.elevation_slab_mm=1",
                                                       "acquisition.plane_waves=7", "scatterers.density_per_mm3=6"])
             # its first frame only touches; the 1 and 2 mm frames are within the linear model's strain limit
-            poses = [p.to_pose() for p in paper_indentation_sequence(scene, frames=3)[1:]]
+            poses = [p.to_pose() for p in paper_indentation_sequence(scene, frames=3)[1:]] * SCALING_PASSES
             frames, refused = warm_frames(scene, preset, poses)
             if refused:
                 raise RuntimeError(f"mesh size scaling, {level} mesh, {preset}: {refused[0]}")
@@ -211,7 +217,8 @@ def mesh_size_scaling_rows(quick: bool):
         rows.append({"preset": preset, "axis": "mesh DOFs", "sizes": " ".join(f"{d:g}" for d in dofs),
                      "s/frame": " ".join(f"{t:.3g}" for t in seconds), "fitted exponent": fitted_exponent(dofs, seconds)})
     return rows, [f"mesh DOFs: whole frames (back-projection, contact, friction, field, deformed scatterers, image) "
-                  f"at the P1 levels {', '.join(levels)}, the median of the sec. 3.2 sequence's 1 and 2 mm frames. "
+                  f"at the P1 levels {', '.join(levels)}, the median of the sec. 3.2 sequence's 1 and 2 mm frames, "
+                  f"{SCALING_PASSES} passes. "
                   "Share of contact, friction and field recovery in them: " + ", ".join(mechanics_share) + "."]
 
 
