@@ -22,6 +22,11 @@ PARDISO_THREADS = 2
 os.environ.setdefault("MKL_NUM_THREADS", str(PARDISO_THREADS))
 os.environ.setdefault("MKL_DYNAMIC", "FALSE")
 os.environ.setdefault("MKL_CBWR", "COMPATIBLE")
+# PARDISO's OpenMP threads otherwise spin for 200 ms after each parallel region, on the core the node's
+# imaging stage (numba, TBB threads) needs next: the coarse-mesh node served 22.9 images/s with them
+# spinning (median of four 15 s runs) against 25.6 with them asleep at once (six runs; 25.9 with the
+# sequential solves before), and the solve is no slower.
+os.environ.setdefault("KMP_BLOCKTIME", "0")
 _MKL_DOMAIN_PARDISO = 4  # mkl.h's MKL_DOMAIN_PARDISO
 
 import numpy as np  # noqa: E402
