@@ -39,10 +39,15 @@ def _pardiso_library():
     try:
         import pypardiso
         solver = pypardiso.PyPardisoSolver(mtype=2)
-        solver.libmkl.MKL_Domain_Set_Num_Threads(ctypes.c_int(PARDISO_THREADS), ctypes.c_int(_MKL_DOMAIN_PARDISO))
-        return solver._mkl_pardiso, solver._pt_type
     except Exception:  # pypardiso missing or MKL not loadable: SciPy fallback
         return None
+    # MKL returns 1 where it took the setting; on any other thread count the frames would differ in their
+    # last bits from another process's, so refuse rather than run.
+    if solver.libmkl.MKL_Domain_Set_Num_Threads(ctypes.c_int(PARDISO_THREADS),
+                                                ctypes.c_int(_MKL_DOMAIN_PARDISO)) != 1:
+        raise RuntimeError(f"MKL refused to run PARDISO on {PARDISO_THREADS} threads "
+                           "(MKL_Domain_Set_Num_Threads): frames would not be bit-identical across processes")
+    return solver._mkl_pardiso, solver._pt_type
 
 
 _PARDISO = _pardiso_library()
