@@ -7,6 +7,7 @@ import cmath
 import math
 
 import numba
+import numpy as np
 
 from .transducer_kernels import elevation_factor, sub_element_geometry
 
@@ -56,15 +57,27 @@ def advance_element_spectra(state, step, gain_lo, gain_hi, frac, out):
     g = gain_lo + frac[k] (gain_hi - gain_lo) (the elevation factor, linear between its update frequencies),
     then state *= step (advanced in place, so that the next block continues from it)."""
     n_scat, n_sub, n_el = state.shape
-    for k in range(frac.shape[0]):
-        t = frac[k]
-        for i in range(n_scat):
+    n_freq = frac.shape[0]
+    running = np.empty(n_el, state.dtype)
+    for i in range(n_scat):
+        # One scatterer's state is carried through every frequency of the block before the next: it stays in
+        # cache, where frequency-outermost re-read the whole block's state and step at every frequency.
+        for m in range(n_sub):
             for e in range(n_el):
-                out[k, i, e] = 0
-            for m in range(n_sub):
+                running[e] = state[i, m, e]
+            for k in range(n_freq):
                 # elements innermost: independent complex multiplies the compiler vectorises
-                for e in range(n_el):
-                    out[k, i, e] += state[i, m, e]
-                    state[i, m, e] *= step[i, m, e]
+                if m == 0:
+                    for e in range(n_el):
+                        out[k, i, e] = running[e]
+                        running[e] *= step[i, m, e]
+                else:
+                    for e in range(n_el):
+                        out[k, i, e] += running[e]
+                        running[e] *= step[i, m, e]
+            for e in range(n_el):
+                state[i, m, e] = running[e]
+        for k in range(n_freq):
+            t = frac[k]
             for e in range(n_el):
                 out[k, i, e] *= gain_lo[i, e] + t * (gain_hi[i, e] - gain_lo[i, e])
