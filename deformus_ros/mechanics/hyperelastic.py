@@ -275,32 +275,31 @@ def _assemble_range(first, last, u, force, data, tangent, arrays):
     (element_dofs, gradients, weights, mu, lam, patch_first, patch_dof_first, patch_dofs,
      local_dofs, patch_volume, scatter_first, scatter) = arrays
     n_quadrature, n_local = gradients.shape[1], gradients.shape[2]
-    largest = 0
+    largest, most_elements = 0, 0
     for p in range(first, last):
         largest = max(largest, patch_dof_first[p + 1] - patch_dof_first[p])
+        most_elements = max(most_elements, patch_first[p + 1] - patch_first[p])
     block_force = np.empty(largest)
     block = np.empty((largest, largest))
-    volume_block = np.empty((largest, largest))  # sum_q w J (h_ai h_bk - h_ak h_bi), the d s / d u of a patch
     volume_gradient = np.empty(largest)  # s = sum_q w J h: d (deformed volume) / d u
+    deformation = np.empty((most_elements, n_quadrature, 3, 3))  # F and det F at each of the patch's points
+    point_det = np.empty((most_elements, n_quadrature))
     energy, min_j = 0.0, np.inf
-    f = np.empty((3, 3))
     finv = np.empty((3, 3))
     h = np.empty((n_local, 3))
     for p in range(first, last):
         size = patch_dof_first[p + 1] - patch_dof_first[p]
-        block_force[:size] = 0.0
-        block[:size, :size] = 0.0
-        volume_block[:size, :size] = 0.0
-        volume_gradient[:size] = 0.0
-        reference_volume, deformed_volume, inverted = 0.0, 0.0, False
+        e_first, e_last = patch_first[p], patch_first[p + 1]
         # A patch of one P1 element: its volume ratio is its det F, and the lambda term the point's own
         # (the same energy, force and tangent, without the patch's volume terms).
-        on_volume = patch_volume and patch_first[p + 1] - patch_first[p] > 1
-        for e in range(patch_first[p], patch_first[p + 1]):
-            local = local_dofs[e]
-            m_e, l_e = mu[e], lam[e]
+        on_volume = patch_volume and e_last - e_first > 1
+        # First F and det F at every point, so that the patch's volume ratio, on which its lambda term's
+        # force and tangent coefficients depend, is known before the points' terms are added.
+        reference_volume, deformed_volume, inverted = 0.0, 0.0, False
+        for e in range(e_first, e_last):
             for q in range(n_quadrature):
                 g = gradients[e, q]
+                f = deformation[e - e_first, q]
                 for i in range(3):
                     for jj in range(3):
                         s = 1.0 if i == jj else 0.0
@@ -310,10 +309,35 @@ def _assemble_range(first, last, u, force, data, tangent, arrays):
                 det = (f[0, 0] * (f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1])
                        - f[0, 1] * (f[1, 0] * f[2, 2] - f[1, 2] * f[2, 0])
                        + f[0, 2] * (f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0]))
+                point_det[e - e_first, q] = det
                 min_j = min(min_j, det)
-                if not det > 0.0:
-                    inverted = True
-                    continue
+                inverted = inverted or not det > 0.0
+                reference_volume += weights[e, q]
+                deformed_volume += weights[e, q] * det
+        if inverted:
+            energy = np.inf
+            continue
+        # W_P = V lambda/2 (ln J_P)^2 with J_P = deformed / reference volume, d(deformed volume)/du = s: its
+        # force is coefficient s, its tangent outer s s^T plus coefficient d s / d u, the last added point by point.
+        coefficient, outer = 0.0, 0.0
+        if on_volume:
+            l_p = lam[e_first]
+            ratio = deformed_volume / reference_volume
+            log_ratio = np.log(ratio)
+            energy += reference_volume * 0.5 * l_p * log_ratio * log_ratio
+            coefficient = l_p * log_ratio / ratio
+            outer = l_p * (1.0 - log_ratio) / (ratio * ratio * reference_volume)
+        block_force[:size] = 0.0
+        volume_gradient[:size] = 0.0
+        if tangent:
+            block[:size, :size] = 0.0
+        for e in range(e_first, e_last):
+            local = local_dofs[e]
+            m_e, l_e = mu[e], lam[e]
+            for q in range(n_quadrature):
+                g = gradients[e, q]
+                f = deformation[e - e_first, q]
+                det = point_det[e - e_first, q]
                 finv[0, 0] = (f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1]) / det
                 finv[0, 1] = (f[0, 2] * f[2, 1] - f[0, 1] * f[2, 2]) / det
                 finv[0, 2] = (f[0, 1] * f[1, 2] - f[0, 2] * f[1, 1]) / det
@@ -343,45 +367,38 @@ def _assemble_range(first, last, u, force, data, tangent, arrays):
                         fg = f[i, 0] * g[a, 0] + f[i, 1] * g[a, 1] + f[i, 2] * g[a, 2]
                         block_force[local[3 * a + i]] += w * (m_e * fg + (l_point * log_j - m_e) * h[a, i])
                 if on_volume:
-                    reference_volume += w
-                    deformed_volume += w * det
                     for a in range(n_local):
                         for i in range(3):
                             volume_gradient[local[3 * a + i]] += w * det * h[a, i]
                 if not tangent:
                     continue
-                c_geo = m_e - l_point * log_j
+                # The point's tangent: w (c_geo h_bi h_ak + l_point h_ai h_bk + mu g_a.g_b delta_ik), plus the
+                # patch's coefficient times d s / d u = w J (h_ai h_bk - h_ak h_bi). Symmetric in (a i) <-> (b k):
+                # each pair of nodes is computed once and added to both blocks.
+                volume_part = coefficient * w * det
+                c_swap = w * (m_e - l_point * log_j) - volume_part
+                c_same = w * l_point + volume_part
+                c_mu = w * m_e
                 for a in range(n_local):
-                    for b in range(n_local):
-                        gg = g[a, 0] * g[b, 0] + g[a, 1] * g[b, 1] + g[a, 2] * g[b, 2]
+                    for b in range(a, n_local):
+                        gg = c_mu * (g[a, 0] * g[b, 0] + g[a, 1] * g[b, 1] + g[a, 2] * g[b, 2])
                         for i in range(3):
                             ra = local[3 * a + i]
                             for k in range(3):
                                 rb = local[3 * b + k]
-                                value = c_geo * h[b, i] * h[a, k] + l_point * h[a, i] * h[b, k]
+                                value = c_swap * h[b, i] * h[a, k] + c_same * h[a, i] * h[b, k]
                                 if i == k:
-                                    value += m_e * gg
-                                block[ra, rb] += w * value
-                                if on_volume:
-                                    volume_block[ra, rb] += w * det * (h[a, i] * h[b, k] - h[a, k] * h[b, i])
-        if inverted:
-            energy = np.inf
-            continue
+                                    value += gg
+                                block[ra, rb] += value
+                                if b != a:
+                                    block[rb, ra] += value
         if on_volume:
-            # W = V lambda/2 (ln J_P)^2 with J_P = deformed / reference volume, d(deformed volume)/du = s.
-            l_p = lam[patch_first[p]]
-            ratio = deformed_volume / reference_volume
-            log_ratio = np.log(ratio)
-            energy += reference_volume * 0.5 * l_p * log_ratio * log_ratio
-            coefficient = l_p * log_ratio / ratio
             for a in range(size):
                 block_force[a] += coefficient * volume_gradient[a]
             if tangent:
-                outer = l_p * (1.0 - log_ratio) / (ratio * ratio * reference_volume)
                 for a in range(size):
                     for b in range(size):
-                        block[a, b] += outer * volume_gradient[a] * volume_gradient[b] + (
-                            coefficient * volume_block[a, b])
+                        block[a, b] += outer * volume_gradient[a] * volume_gradient[b]
         lo = patch_dof_first[p]
         for a in range(size):
             force[patch_dofs[lo + a]] += block_force[a]
