@@ -4,7 +4,7 @@
 
 Frictionless indentation of the default phantom over the vessel, deeper frame by frame as in a sequence
 (each neo-Hookean frame warm-started from the previous one): untilted, then the paper's sec. 3.2 sequence
-(30 deg tilt, 1-5 mm; not in --quick). Per depth: each model's contact time
+(30 deg tilt, 1-5 mm) and a press at tracker rate (2-2.5 mm, 0.1 mm a frame; neither in --quick). Per depth: each model's contact time
 (median of repeats for the linear model, whose frames are independent; the one warm-started solve for the
 neo-Hookean model), the probe's force, the vessel top's displacement, and their differences. A frame a model
 refuses shows the reason instead of numbers. Run with OPENBLAS_NUM_THREADS=1 on a shared machine.
@@ -23,6 +23,7 @@ import numpy as np
 
 FULL_DEPTHS_MM = (0.5, 1, 2, 4, 8, 12)
 QUICK_DEPTHS_MM = (0.5, 2)
+TRACKER_RATE_DEPTHS_MM = (2.0, 2.1, 2.2, 2.3, 2.4, 2.5)  # the first from first contact, then 0.1 mm a frame
 
 
 def mechanics_model_rows(quick: bool):
@@ -43,6 +44,9 @@ def mechanics_model_rows(quick: bool):
              (QUICK_DEPTHS_MM if quick else FULL_DEPTHS_MM)]
     if not quick:  # the paper's sec. 3.2 sequence: 30 deg tilt, 1-5 mm, hand jitter
         cases += [("sec. 3.2, 30 deg", p.to_pose()) for p in paper_indentation_sequence(scene, frames=6)[1:]]
+        # a press at tracker rate: 3 mm/s at 30 Hz, each frame one load step from the last
+        cases += [("tracker rate, 0.1 mm a frame", tilted_pose_mm((0, 0, -depth_mm)))
+                  for depth_mm in TRACKER_RATE_DEPTHS_MM]
     start, rows = None, []
     for case, pose in cases:
         projection = back_project(scene.probe, scene.box, pose)
@@ -76,8 +80,9 @@ def mechanics_model_rows(quick: bool):
         rows.append(row)
     notes = [f"Mesh level {level}, probe over the vessel, frictionless; the neo-Hookean frames of a case are a "
              "sequence (each warm-started from the one above), so their time includes the load steps from "
-             f"the previous depth ({large_contact.LOAD_STEP_M * 1e3:g} mm each). Target: <= 2 s per "
-             "neo-Hookean frame on the default mesh."]
+             f"the previous depth ({large_contact.LOAD_STEP_M * 1e3:g} mm each). The tracker-rate case presses "
+             "0.1 mm a frame (3 mm/s at 30 Hz): after its first frame, each is one load step from the last, as "
+             "in a tracked sequence. Target: <= 2 s per neo-Hookean frame on the default mesh."]
     return rows, notes
 
 

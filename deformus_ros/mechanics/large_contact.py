@@ -115,6 +115,7 @@ class Equilibrium:
     contact_force_n: np.ndarray  # (P,) each mesh point's normal contact force: the next solve's multipliers
     tile_index: tuple | None = None  # the tile it was solved on, and its contact points' forces (Q,): the
     contact_point_force_n: np.ndarray | None = None  # next solve's multipliers where it uses the same tile
+    penalty_n_m: float | None = None  # the penalty its multipliers settled with: the next solve's first one there
 
 
 def solve_large_contact(mechanics: Mechanics, scene: Scene, pose: Pose, back_projection: BackProjection,
@@ -157,13 +158,20 @@ def solve_large_contact(mechanics: Mechanics, scene: Scene, pose: Pose, back_pro
         increment = None  # the last load step's change; the path's steps are equal, so it predicts the next
         predictor_prepare = 0.0  # condensing a tile for the linear predictor: preparation, not this stage
         step_from = start.pose
-        for step_pose, last in _pose_path(start.pose, pose, scene.probe):
+        for step, (step_pose, last) in enumerate(_pose_path(start.pose, pose, scene.probe)):
             if increment is None:
                 increment, condensing = _linear_increment(mechanics, scene, tile, start.pose, step_pose)
                 predictor_prepare += condensing
                 if increment is not None:
                     increment = increment[0], solver.on_points(increment[1])
             guess = (u, pressure) if increment is None else solver.predicted(u, pressure, *increment)
+            if step == 0 and last and start.tile_index == tile.index:
+                # A frame one load step from the last (a sequence at tracker rate) starts from the penalty
+                # that closed the last frame's gaps: starting lower would spend a multiplier update (a
+                # minimisation, a second or more) finding it again. Not over several steps: measured, the
+                # last frame's penalty is too stiff for their first ones (12 mm from 8 mm in 1 mm steps:
+                # 120 Newton iterations against 100).
+                solver.penalty_n_m = start.penalty_n_m
             solved_u, solved_pressure = solver.load_step(scene.probe, step_from, step_pose, (u, pressure), guess,
                                                          last, MAX_LOAD_STEP_CUTS)
             increment = solved_u - u, solved_pressure - pressure
@@ -179,7 +187,7 @@ def solve_large_contact(mechanics: Mechanics, scene: Scene, pose: Pose, back_pro
                                    timings)
             contact_force = np.zeros(len(mechanics.points_m))
             contact_force[tile.points] = solver.contact_points.T @ pressure
-            return result, Equilibrium(pose, u, contact_force, tile.index, pressure)
+            return result, Equilibrium(pose, u, contact_force, tile.index, pressure, solver.penalty_n_m)
         lower = np.minimum(lower, top[penetrating, :2].min(axis=0) - TILE_MARGIN_M)
         upper = np.maximum(upper, top[penetrating, :2].max(axis=0) + TILE_MARGIN_M)
     raise ContactError(f"neo-Hookean contact: the skin outside the largest contact tile penetrates the probe by "
@@ -330,7 +338,7 @@ class _TileSolver:
         self.contact_points, self.chord_allowance_m = skin_contact_points(mechanics, tile, fillet_radius_m)
         self.factor = mechanics.recovery_factor()
         stiffness_scale_n_m = float(stiffness_diagonal[self.tile_dofs].mean())
-        self.penalty_n_m = PENALTY_FACTOR * stiffness_scale_n_m
+        self.first_penalty_n_m = self.penalty_n_m = PENALTY_FACTOR * stiffness_scale_n_m
         self.max_penalty_n_m = PENALTY_FACTOR ** 4 * stiffness_scale_n_m
         # Below this residual a state counts as unloaded: the force that moves a node by a micrometre.
         self.force_floor_n = stiffness_scale_n_m * 1e-6
@@ -368,15 +376,15 @@ class _TileSolver:
         """The equilibrium at `to_pose` (`equilibrium` from `guess`). Where it is not found, the step from
         the equilibrium `start` (displacement, contact point forces) at `from_pose` is cut in two halves,
         each solved the same way, with `cuts_left` more cuts allowed; the last failure is raised."""
-        penalty_n_m = self.penalty_n_m
         try:
             return self.equilibrium(ProbeIndenter(probe, to_pose), *guess, final=final)
         except ContactError as failure:
             if cuts_left == 0:
                 raise ContactError(f"{failure} (with the load step halved {MAX_LOAD_STEP_CUTS} times, to "
                                    f"{LOAD_STEP_M / 2 ** MAX_LOAD_STEP_CUTS * 1e3:g} mm)") from None
-        # The failed attempt may have stiffened the penalty in vain: the halves start from the step's own.
-        self.penalty_n_m = penalty_n_m
+        # The failed attempt may have stiffened the penalty in vain, or started from one too stiff for this
+        # step (the frame before's, or an earlier step's): the halves start from the first one again.
+        self.penalty_n_m = self.first_penalty_n_m
         middle = _pose_between(from_pose, to_pose, 0.5)
         half = self.load_step(probe, from_pose, middle, start, start, False, cuts_left - 1)
         guess = self.predicted(*half, half[0] - start[0], half[1] - start[1])
