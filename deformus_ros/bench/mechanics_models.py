@@ -4,10 +4,11 @@
 
 Frictionless indentation of the default phantom over the vessel, deeper frame by frame as in a sequence
 (each neo-Hookean frame warm-started from the previous one): untilted, then the paper's sec. 3.2 sequence
-(30 deg tilt, 1-5 mm) and a press at tracker rate (2-2.5 mm, 0.1 mm a frame; neither in --quick). Per depth: each model's contact time
-(median of repeats for the linear model, whose frames are independent; the one warm-started solve for the
-neo-Hookean model), the probe's force, the vessel top's displacement, and their differences. A frame a model
-refuses shows the reason instead of numbers. Run with OPENBLAS_NUM_THREADS=1 on a shared machine.
+(30 deg tilt, 1-5 mm) and a press at tracker rate (2-2.5 mm, 0.1 mm a frame; neither in --quick). Per
+depth: each model's contact time (median of repeats for the linear model, whose frames are independent; the
+one warm-started solve for the neo-Hookean model), the probe's force, the vessel top's displacement, and
+their differences. A frame a model refuses shows the reason instead of numbers. Run with
+OPENBLAS_NUM_THREADS=1 on a shared machine.
 """
 from __future__ import annotations
 

@@ -382,8 +382,10 @@ class _TileSolver:
             if cuts_left == 0:
                 raise ContactError(f"{failure} (with the load step halved {MAX_LOAD_STEP_CUTS} times, to "
                                    f"{LOAD_STEP_M / 2 ** MAX_LOAD_STEP_CUTS * 1e3:g} mm)") from None
-        # The failed attempt may have stiffened the penalty in vain, or started from one too stiff for this
-        # step (the frame before's, or an earlier step's): the halves start from the first one again.
+        # The failed attempt may have stiffened the penalty in vain, or started from one too stiff for Newton
+        # (the last frame's, or one an earlier step grew): the halves start from the frame's first one.
+        # Measured: from the step's own, the default mesh's 12 mm frame (from 8 mm) fails 10.5 -> 10.75 mm
+        # at 10 x the first, and the vein scene's 14 mm frame (100 x the first, carried from 13 mm) fails.
         self.penalty_n_m = self.first_penalty_n_m
         middle = _pose_between(from_pose, to_pose, 0.5)
         half = self.load_step(probe, from_pose, middle, start, start, False, cuts_left - 1)
