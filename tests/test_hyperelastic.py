@@ -169,6 +169,28 @@ def test_a_deeper_frame_passes_every_check_and_a_warm_start_gives_the_same_solut
     assert abs(again.normal_force_n / result.normal_force_n - 1) < 1e-5
 
 
+def test_a_frame_carries_the_penalty_its_gaps_closed_with(coarse, monkeypatch):
+    """The next frame one load step away starts from the penalty the last one's gaps closed with: not one
+    raised after they had closed. With every multiplier update after the first raising it (trigger 0), the
+    rule before raised it once more on the settled pass, tenfold."""
+    scene, mechanics = coarse
+    monkeypatch.setattr(large_contact, "PENALTY_GROWTH_TRIGGER", 0.0)
+    penalties = []
+    minimise = large_contact._TileSolver._minimise
+
+    def recorded(self, *args):
+        penalties.append((self.penalty_n_m, self.max_penalty_n_m))
+        return minimise(self, *args)
+    monkeypatch.setattr(large_contact._TileSolver, "_minimise", recorded)
+    pose = tilted_pose_mm([0, 0, -1.0], 0.0)
+    result, equilibrium = large_contact.solve_large_contact(mechanics, scene, pose,
+                                                            back_project(scene.probe, scene.box, pose))
+    _every_check_holds(result, mechanics, scene, pose)
+    last_penalty, max_penalty = penalties[-1]
+    assert last_penalty < max_penalty  # it could still be raised
+    assert equilibrium.penalty_n_m == last_penalty
+
+
 def test_a_tangent_is_assembled_only_where_a_newton_step_starts(coarse, monkeypatch):
     """Not at a point that already meets its tolerance: a line search's accepted trial, or where the next
     multiplier update's minimisation starts (a tangent takes about 60 ms on the default mesh)."""

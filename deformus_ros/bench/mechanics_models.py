@@ -4,7 +4,7 @@
 
 Frictionless indentation of the default phantom over the vessel, deeper frame by frame as in a sequence
 (each neo-Hookean frame warm-started from the previous one): untilted, then the paper's sec. 3.2 sequence
-(30 deg tilt, 1-5 mm) and a press at tracker rate (2-2.5 mm, 0.1 mm a frame; neither in --quick). Per
+(30 deg tilt, 1-5 mm) and a press at tracker rate (2-3 mm, 0.1 mm a frame; neither in --quick). Per
 depth: each model's contact time (median of repeats for the linear model, whose frames are independent; the
 one warm-started solve for the neo-Hookean model), the probe's force, the vessel top's displacement, and
 their differences. A frame a model refuses shows the reason instead of numbers. Run with
@@ -24,7 +24,8 @@ import numpy as np
 
 FULL_DEPTHS_MM = (0.5, 1, 2, 4, 8, 12)
 QUICK_DEPTHS_MM = (0.5, 2)
-TRACKER_RATE_DEPTHS_MM = (2.0, 2.1, 2.2, 2.3, 2.4, 2.5)  # the first from first contact, then 0.1 mm a frame
+# 2.0-3.0 mm: the first from first contact, then 0.1 mm a frame
+TRACKER_RATE_DEPTHS_MM = tuple(round(2.0 + 0.1 * k, 1) for k in range(11))
 
 
 def mechanics_model_rows(quick: bool):

@@ -415,9 +415,12 @@ class _TileSolver:
                 continue
             last_violation, violation = violation, max(float(np.abs(gap[pressure_n > 0]).max(initial=0.0)),
                                                        float(-gap.min()))
-            if violation > PENALTY_GROWTH_TRIGGER * last_violation:
+            if violation > PENALTY_GROWTH_TRIGGER * last_violation and not (settled and final):
                 # Where the tissue under the probe is much stiffer than at the skin (a stiff inclusion close
-                # below), the gaps shrink slowly: a stiffer penalty speeds them up.
+                # below), the gaps shrink slowly: a stiffer penalty speeds them up. Not once a frame's gaps
+                # are closed: the next frame may start from its penalty, and one raised tenfold there cost
+                # frames 0.1 mm apart from 2.6 mm on the default mesh 15-24 Newton iterations against 6-8.
+                # An intermediate step keeps the rule: the deep frames' paths were measured with it.
                 self.penalty_n_m = min(self.penalty_n_m * PENALTY_FACTOR, self.max_penalty_n_m)
             if settled:
                 unloaded_gap, _ = self._gaps(indenter, self._contact_positions(np.zeros_like(u)))
