@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 import scipy.optimize
+import scipy.spatial
 import scipy.sparse.linalg as spla
 
 from deformus_ros.backprojection import back_project
@@ -234,17 +235,27 @@ def test_contact_points_that_all_press_read_as_pressure_at_every_node(order):
 def _every_check_holds(result, mechanics, scene, pose):
     """The hard-case checks (load balance and convergence are enforced inside the solver), and the skin
     between the nodes out of the probe too: every skin facet's centroid, found here from the mesh's own
-    boundary, outside the probe but for the depth a flat facet with its corners on the fillet cannot avoid."""
+    boundary, outside the probe but for the depth a flat facet with its corners on the fillet cannot avoid
+    (a quadratic facet bends with the fillet: none)."""
     assert result.problems == [] and result.converged
     assert result.min_det_f > 0 and result.max_penetration_m <= contact.PENETRATION_TOLERANCE_M
     assert result.min_contact_pressure_pa >= 0 and np.all(np.isfinite(result.point_displacement_m))
     faces, count = np.unique(tet_faces(mechanics.mesh.tets), axis=0, return_counts=True)
     skin = faces[(count == 1) & np.all(mechanics.points_m[faces, 2] > -1e-9, axis=1)]
     corners = mechanics.points_m[skin]
-    offsets = corners - corners.mean(axis=1, keepdims=True)
-    unavoidable = np.linalg.eigvalsh(np.einsum("fia,fib->fab", offsets, offsets) / 3)[:, -1] / (
-        2 * scene.probe.fillet_radius_m)
-    deformed = (corners + result.point_displacement_m[skin]).mean(axis=1)
+    moved_corners = corners + result.point_displacement_m[skin]
+    if mechanics.order == 1:
+        offsets = corners - corners.mean(axis=1, keepdims=True)
+        unavoidable = np.linalg.eigvalsh(np.einsum("fia,fib->fab", offsets, offsets) / 3)[:, -1] / (
+            2 * scene.probe.fillet_radius_m)
+        deformed = moved_corners.mean(axis=1)
+    else:  # the 6-node triangle's centroid: -1/9 at each corner, 4/9 at each edge's middle node
+        gap_to_node, middles = scipy.spatial.cKDTree(mechanics.points_m).query(
+            (corners + np.roll(corners, -1, axis=1)) / 2)
+        assert gap_to_node.max() < 1e-9  # the middle nodes of straight edges, found by position
+        moved_middles = mechanics.points_m[middles] + result.point_displacement_m[middles]
+        unavoidable = 0.0
+        deformed = (4 * moved_middles.sum(axis=1) - moved_corners.sum(axis=1)) / 9
     distance, _ = contact.ProbeIndenter(scene.probe, pose).closest(deformed)
     assert np.all(distance >= -unavoidable - contact.PENETRATION_TOLERANCE_M), (-distance - unavoidable).max()
     # what the frame reports of it (the facets wholly in the contact tile: those the probe can reach)
